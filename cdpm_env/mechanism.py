@@ -1,0 +1,172 @@
+"""The nominal mechanism: what the controller and every compensator know.
+
+A planar cable-driven parallel mechanism with m >= 3 cables whose exit points ``A_i`` (the
+pulleys) are fixed in the world frame O-XY (centre of the frame plane, x right, y up, mm). The
+end-effector of mass ``mass_kg`` hangs from the cables at its centre G. The cables are linear
+springs of axial stiffness ``cable_EA_N``; the controller keeps them taut with ``pretension_N``.
+
+The pretension rule lives here and nowhere else: for a geometric cable length ``l`` (Eq. 1) the
+controller commands the drive length ``l - T_pre * l / EA`` so that a cable whose zero length is
+exact carries about ``T_pre`` when the end-effector sits at the commanded point.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+GRAVITY_M_S2 = 9.81
+
+MECHANISM_KEYS = ("anchors_mm", "mass_kg", "cable_EA_N", "pretension_N")
+
+
+def _finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v}")
+    if v < 0 or (v == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}, got {v}")
+    return v
+
+
+def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:
+    """Return ``anchors_mm`` as a read-only float64 ``(m, 2)`` array or raise ``ValueError``.
+
+    Requires m >= 3 finite, pairwise distinct exit points that are not all on one line (a planar
+    mechanism whose anchors are collinear cannot hold a pose against gravity in 2 DOF).
+    """
+    try:
+        a = np.array(anchors_mm, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an (m, 2) array of numbers") from None
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (m, 2), got {a.shape}")
+    if a.shape[0] < 3:
+        raise ValueError(f"{name} needs m >= 3 cables, got m = {a.shape[0]}")
+    if not np.all(np.isfinite(a)):
+        row = int(np.argwhere(~np.isfinite(a))[0, 0])
+        raise ValueError(f"{name} row {row} is not finite: {a[row].tolist()}")
+    diff = a[:, None, :] - a[None, :, :]
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    if np.min(dist) < 1e-6:
+        i, j = np.unravel_index(np.argmin(dist), dist.shape)
+        raise ValueError(f"{name} rows {min(i, j)} and {max(i, j)} are the same point")
+    centred = a - a.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] <= 1e-9 * max(sv[0], 1.0):
+        raise ValueError(f"{name} are collinear: the mechanism has no planar workspace")
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class Mechanism:
+    """The mechanism as designed (nominal). Immutable and validated at construction.
+
+    Attributes
+    ----------
+    anchors_mm : (m, 2) exit points A_i of the cables, world frame, mm.
+    mass_kg : end-effector mass.
+    cable_EA_N : nominal axial stiffness E*A of every cable, N.
+    pretension_N : the tension the controller's pretension rule aims for, N.
+    """
+
+    anchors_mm: np.ndarray
+    mass_kg: float
+    cable_EA_N: float
+    pretension_N: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "anchors_mm", validate_anchors(self.anchors_mm))
+        object.__setattr__(self, "mass_kg", _finite_positive("mass_kg", self.mass_kg))
+        object.__setattr__(self, "cable_EA_N", _finite_positive("cable_EA_N", self.cable_EA_N))
+        object.__setattr__(
+            self,
+            "pretension_N",
+            _finite_positive("pretension_N", self.pretension_N, allow_zero=True),
+        )
+
+    @property
+    def m(self) -> int:
+        """Number of cables."""
+        return int(self.anchors_mm.shape[0])
+
+    @property
+    def weight_N(self) -> np.ndarray:
+        """Gravity force on the end-effector, (2,) N, pointing -y."""
+        return np.array([0.0, -self.mass_kg * GRAVITY_M_S2])
+
+    def command_from_geometric(self, lengths_mm: np.ndarray) -> np.ndarray:
+        """The pretension rule: drive lengths ``l - T_pre * l / EA`` for geometric lengths ``l``."""
+        lengths_mm = np.asarray(lengths_mm, dtype=np.float64)
+        return lengths_mm * (1.0 - self.pretension_N / self.cable_EA_N)
+
+    def geometric_from_command(self, commands_mm: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`command_from_geometric`."""
+        commands_mm = np.asarray(commands_mm, dtype=np.float64)
+        return commands_mm / (1.0 - self.pretension_N / self.cable_EA_N)
+
+    def contains(self, points_mm: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
+        """(n,) bool: which points lie inside the anchors' convex hull, ``margin_mm`` inside it."""
+        from scipy.spatial import ConvexHull
+
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        hull = ConvexHull(self.anchors_mm)
+        # hull.equations rows: n . x + c <= 0 inside, with |n| = 1
+        dist = pts @ hull.equations[:, :2].T + hull.equations[:, 2]
+        return np.all(dist <= -margin_mm, axis=1)
+
+    def to_mapping(self) -> dict:
+        """The ``[mechanism]`` table of a scenario TOML."""
+        return {
+            "anchors_mm": self.anchors_mm.tolist(),
+            "mass_kg": self.mass_kg,
+            "cable_EA_N": self.cable_EA_N,
+            "pretension_N": self.pretension_N,
+        }
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any], where: str = "[mechanism]") -> Mechanism:
+        """Build from a ``[mechanism]`` table; unknown or missing keys raise ``ValueError``."""
+        if not isinstance(table, Mapping):
+            raise ValueError(f"{where} must be a table, got {type(table).__name__}")
+        unknown = sorted(set(table) - set(MECHANISM_KEYS))
+        if unknown:
+            raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(MECHANISM_KEYS)}")
+        missing = [k for k in MECHANISM_KEYS if k not in table]
+        if missing:
+            raise ValueError(f"{where} is missing key(s) {missing}")
+        try:
+            return cls(**{k: table[k] for k in MECHANISM_KEYS})
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Mechanism:
+        """Read the ``[mechanism]`` table of a scenario TOML file."""
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+        if "mechanism" not in data:
+            raise ValueError(f"{path}: no [mechanism] table")
+        return cls.from_mapping(data["mechanism"], where=f"{path} [mechanism]")
+
+
+def li2023() -> Mechanism:
+    """The 4-cable 2-DOF rig of Li et al. 2023 (Section 4.1): a 1500 x 2100 mm vertical frame,
+    exit points at its corners (A1 top-left, A2 top-right, A3 bottom-right, A4 bottom-left),
+    a 0.3 kg end-effector."""
+    return Mechanism(
+        anchors_mm=[[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]],
+        mass_kg=0.3,
+        cable_EA_N=5000.0,
+        pretension_N=20.0,
+    )
