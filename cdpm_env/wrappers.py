@@ -1,0 +1,246 @@
+"""Compensators as Gymnasium wrappers: layers of a command chain.
+
+Every layer answers ``command_for(points_mm) -> (n, m)`` drive lengths. The bare env answers with
+the nominal command (inverse kinematics on the design + pretension rule). A layer calibrates itself
+on the rig the first time it sees it (its measurements are counted by the rig, so they show in
+``info["measurements"]``), builds its own ``command_for`` on top of the layer below, and installs
+the difference from the nominal command as the env's feed-forward, so that a zero action executes
+the compensated command.
+
+``GridIDWCompensation(GeometricCompensation(env))`` is the paper's comprehensive method:
+the geometric layer sees the nominal commands and measures the rig with them; the grid layer sees
+the geometrically compensated commands, measures its vertices with those, and adds its
+interpolated correction on top.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from cdpm_env import identification, kinematics, trajectories
+from cdpm_env.idw import CableSpaceIDW
+
+
+class CommandLayer(gym.Wrapper):
+    """Base class of the compensators: calibrates on a new rig, then installs its commands."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._calibrated_rig = None
+        self.calibration_measurements = 0
+
+    def inner_command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        """The command of the layer below (the nominal command at the bottom of the chain)."""
+        return self.env.get_wrapper_attr("command_for")(points_mm)
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def calibrate(self, rig) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def reset(self, **kwargs) -> tuple[Any, dict]:
+        obs, info = self.env.reset(**kwargs)
+        base = self.env.unwrapped
+        if self._calibrated_rig is not base.rig:
+            before = base.rig.measurements
+            self.calibrate(base.rig)
+            self.calibration_measurements = base.rig.measurements - before
+            base.rig.reset()
+            self._calibrated_rig = base.rig
+        base.feedforward_mm = self.command_for(base.targets_mm) - base.nominal_commands_mm
+        info["measurements"] = int(base.rig.measurements)
+        return obs, info
+
+
+def _has_command_layer(env: gym.Env) -> bool:
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, CommandLayer):
+            return True
+        env = env.env
+    return False
+
+
+class GeometricCompensation(CommandLayer):
+    """Geometric identification (Eq. 18-20) and per-point cable-length correction (Eq. 21-25).
+
+    At the first reset on a rig it measures ``n_points`` static points (the paper's 50, seeded by
+    ``points_seed``) with the nominal commands, identifies the exit-point and zero-length errors of
+    a rigid model (:func:`cdpm_env.identification.identify_rigid`), and from then on commands
+
+    - ``solver="analytic"`` (the reference): inverse kinematics on the identified model;
+    - ``solver=<optimizer name>`` (``"issa"`` is the paper's): for every target, the correction
+      dl'' minimising Phi = ||P_model(l + dl'') - P|| (Eq. 25) with the first-order model of
+      Eq. 22, P_model(l + dl'') = P_model(l) - J^+ dl'', searched in [-max_correction, max_correction]^m
+      with ``budget`` objective evaluations per target. With ``shift_fraction`` > 0 the optimiser
+      works in shifted coordinates y = dl'' - o, o uniform in +-shift_fraction * max_correction
+      per coordinate (drawn from ``optimizer_seed``): the optimum moves away from the origin, which
+      exposes the centre bias of sparrow-type searches (see ``../shared/notes/ssa.md``).
+
+    This layer sees the nominal commands, so it must be the innermost compensator.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        n_points: int = 50,
+        points_mm: np.ndarray | None = None,
+        points_seed: int = 2023,
+        solver: str = "analytic",
+        budget: int = 3000,
+        optimizer_seed: int = 0,
+        shift_fraction: float = 0.0,
+        identify_kwargs: dict | None = None,
+    ) -> None:
+        if _has_command_layer(env):
+            raise ValueError("GeometricCompensation must be the innermost compensator layer")
+        super().__init__(env)
+        if points_mm is None:
+            if n_points < 1:
+                raise ValueError(f"n_points must be >= 1, got {n_points}")
+            points_mm = trajectories.static_points(n_points, seed=points_seed)
+        self.points_mm = np.asarray(points_mm, dtype=np.float64)
+        self.solver = solver
+        self.budget = int(budget)
+        self.optimizer_seed = optimizer_seed
+        self.shift_fraction = float(shift_fraction)
+        self.identify_kwargs = dict(identify_kwargs or {})
+        self.identification = None
+        self.model = None
+        self.optimization_results: list = []
+        self._cache: dict = {}
+
+    def calibrate(self, rig) -> None:
+        base = self.env.unwrapped
+        commands = base.nominal_command(self.points_mm)
+        res = rig.execute(commands)
+        lengths = base.mechanism.geometric_from_command(commands)
+        self.identification = identification.identify_rigid(
+            base.mechanism, lengths, res.measured_mm, **self.identify_kwargs
+        )
+        self.model = self.identification.model
+        self._cache = {}
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        if self.model is None:
+            raise RuntimeError("GeometricCompensation: call reset() first (it calibrates on the rig)")
+        mech = self.env.unwrapped.mechanism
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        if self.solver == "analytic":
+            return mech.command_from_geometric(self.model.lengths_for(pts))
+        key = pts.tobytes()
+        if key not in self._cache:
+            self._cache[key] = self._optimised_lengths(pts)
+        return mech.command_from_geometric(self._cache[key])
+
+    def per_point_problems(self, points_mm: np.ndarray) -> list["CorrectionProblem"]:
+        """The per-point problems of Eq. 21-25 on the identified model, one per target."""
+        base = self.env.unwrapped
+        return correction_problems(
+            self.model, base.mechanism.anchors_mm, points_mm, base.max_correction_mm
+        )
+
+    def _optimised_lengths(self, pts: np.ndarray) -> np.ndarray:
+        import optimizers
+
+        opt = optimizers.get(self.solver)
+        problems = self.per_point_problems(pts)
+        rng = np.random.default_rng(self.optimizer_seed)
+        seeds = rng.integers(2**63 - 1, size=len(problems))
+        out = np.empty((len(pts), self.env.unwrapped.mechanism.m))
+        self.optimization_results = []
+        bound = self.env.unwrapped.max_correction_mm
+        shifts = rng.uniform(-1, 1, size=out.shape) * self.shift_fraction * bound
+        for i, (prob, s) in enumerate(zip(problems, seeds)):
+            shifted = prob.shifted(shifts[i])
+            res = opt.minimize(shifted, shifted.bounds, self.budget, int(s))
+            self.optimization_results.append(res)
+            out[i] = prob.lengths_mm + res.x + shifts[i]
+        return out
+
+
+class CorrectionProblem:
+    """Phi(dl'') = ||e0 - J^+ dl''|| for one target (Eq. 22, 25), batched over candidates.
+
+    ``e0`` is the identified model's predicted position error of the uncorrected command and J^+
+    its pseudo-inverse at the target; the minimiser is the cable-length correction dl''. Also
+    exposes ``residuals`` (the 2-vector) for least-squares solvers.
+    """
+
+    def __init__(self, lengths_mm: np.ndarray, e0_mm: np.ndarray, Jp: np.ndarray, bound_mm: float):
+        self.lengths_mm = lengths_mm
+        self.e0_mm = e0_mm
+        self.Jp = Jp
+        m = lengths_mm.shape[0]
+        self.bounds = np.tile([-bound_mm, bound_mm], (m, 1))
+
+    def residuals(self, X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(X)
+        return self.e0_mm[None, :] - X @ self.Jp.T
+
+    def shifted(self, offset_mm: np.ndarray) -> "CorrectionProblem":
+        """The same problem in coordinates y = dl'' - o: Phi_o(y) = Phi(y + o), bounds moved by -o."""
+        if not np.any(offset_mm):
+            return self
+        e0 = self.e0_mm - self.Jp @ offset_mm
+        out = CorrectionProblem(self.lengths_mm, e0, self.Jp, 0.0)
+        out.bounds = self.bounds - np.asarray(offset_mm)[:, None]
+        return out
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        r = self.residuals(X)
+        return np.hypot(r[:, 0], r[:, 1])
+
+
+def correction_problems(model, anchors_mm, points_mm, bound_mm) -> list[CorrectionProblem]:
+    """Build the per-target problems: nominal lengths, predicted error and J^+ of the model."""
+    pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+    lengths = kinematics.inverse_kinematics(anchors_mm, pts)
+    e0 = model.predict(lengths) - pts
+    Jp = kinematics.pseudo_inverse(kinematics.jacobian(model.anchors_mm, pts))
+    return [CorrectionProblem(lengths[i], e0[i], Jp[i], bound_mm) for i in range(len(pts))]
+
+
+class GridIDWCompensation(CommandLayer):
+    """Cable-length-space grid interpolation compensation (Eq. 26-29) on top of the layer below.
+
+    At the first reset on a rig it measures the vertices of the ``grid_mm`` square cells that
+    contain the env's targets, commanded with the layer below's commands, and from then on adds the
+    inverse-distance-weighted correction (Eq. 27-28, d_K = ||l_tK - l||^2, r = ``power``) to the
+    layer below's command (Eq. 29).
+    """
+
+    def __init__(self, env: gym.Env, grid_mm: float = 10.0, power: float = 1.0) -> None:
+        if not (np.isfinite(grid_mm) and grid_mm > 0):
+            raise ValueError(f"grid_mm must be finite and > 0, got {grid_mm}")
+        super().__init__(env)
+        self.grid_mm = float(grid_mm)
+        self.power = float(power)
+        self.interpolator: CableSpaceIDW | None = None
+
+    def calibrate(self, rig) -> None:
+        base = self.env.unwrapped
+        vertices, _ = trajectories.unique_vertices(base.targets_mm, self.grid_mm)
+        res = rig.execute(self.inner_command_for(vertices))
+        self.interpolator = CableSpaceIDW(
+            base.mechanism.anchors_mm, self.grid_mm, vertices, res.measured_mm, self.power
+        )
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        if self.interpolator is None:
+            raise RuntimeError("GridIDWCompensation: call reset() first (it measures the grid)")
+        mech = self.env.unwrapped.mechanism
+        correction = mech.command_from_geometric(self.interpolator.correction_mm(points_mm))
+        return self.inner_command_for(points_mm) + correction
+
+
+__all__: Sequence[str] = [
+    "CommandLayer",
+    "GeometricCompensation",
+    "GridIDWCompensation",
+    "CorrectionProblem",
+    "correction_problems",
+]

@@ -1,0 +1,84 @@
+"""Optimisers behind one interface: ``optimizers.get(name).minimize(fun, bounds, budget, seed)``.
+
+``fun`` takes a float64 batch ``(k, d)`` and returns ``(k,)``; the result is an
+:class:`~optimizers.base.OptimizeResult` (``x``, ``fun``, ``nfev``, best-so-far ``history``, ...).
+See ``docs/optimizers.md``.
+
+Names: ``issa`` (Li et al. 2023, Eq. 23-24), ``ssa`` (Xue & Shen 2020), ``random``, ``de`` (scipy),
+``cmaes`` (pycma), ``pso`` (constricted PSO), ``lsq`` (scipy least_squares, residual problems only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from .base import (
+    DEFAULT_BUDGET,
+    AskTell,
+    AskTellOptimizer,
+    BudgetedObjective,
+    BudgetExhausted,
+    Optimizer,
+    OptimizeResult,
+    run_ask_tell,
+)
+from .cmaes import CMAES
+from .de import DifferentialEvolution
+from .issa import ISSA
+from .lsq import LeastSquares
+from .pso import PSO
+from .random_search import RandomSearch
+from .ssa import SSA
+
+_REGISTRY: dict[str, Callable[[], object]] = {
+    "issa": ISSA,
+    "ssa": SSA,
+    "random": RandomSearch,
+    "de": DifferentialEvolution,
+    "cmaes": CMAES,
+    "pso": PSO,
+    "lsq": LeastSquares,
+}
+
+
+def register(name: str, factory: Callable[[], object]) -> None:
+    """Add a method: ``factory()`` returns an object with ``.name`` and ``.minimize``."""
+    if name in _REGISTRY:
+        raise ValueError(f"name: {name!r} is already registered")
+    _REGISTRY[name] = factory
+
+
+def available() -> list[str]:
+    """Sorted names accepted by :func:`get`."""
+    return sorted(_REGISTRY)
+
+
+def get(name: str):
+    """A fresh optimiser object for ``name``; KeyError listing the available names otherwise."""
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown optimizer {name!r}; available: {', '.join(available())}") from None
+    return factory()
+
+
+__all__ = [
+    "CMAES",
+    "DEFAULT_BUDGET",
+    "ISSA",
+    "PSO",
+    "SSA",
+    "AskTell",
+    "AskTellOptimizer",
+    "BudgetExhausted",
+    "BudgetedObjective",
+    "DifferentialEvolution",
+    "LeastSquares",
+    "OptimizeResult",
+    "Optimizer",
+    "RandomSearch",
+    "available",
+    "get",
+    "register",
+    "run_ask_tell",
+]
