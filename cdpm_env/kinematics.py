@@ -140,6 +140,46 @@ def _inside_hull(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.all(P @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1)
 
 
+_EPS = float(np.finfo(np.float64).eps)
+
+
+def _fk_terms(ax, ay, Px, Py, lengths):
+    """Residuals, cost, gradient and Newton/Gauss-Newton matrices of the FK least squares.
+
+    ``ax, ay`` ``(n or 1, m)``, ``Px, Py`` ``(n,)``, ``lengths`` ``(n, m)``. Returns the cost
+    ``sum r^2``, its round-off, the descent right-hand side ``b = sum r_i u_i`` and the symmetric 2x2 matrix
+    ``H = sum u u^T + r/d (I - u u^T)`` (the exact Hessian of cost/2), replaced by the Gauss-Newton
+    ``J^T J`` where H is not positive definite.
+    """
+    Lx = ax - Px[:, None]
+    Ly = ay - Py[:, None]
+    d = np.sqrt(Lx * Lx + Ly * Ly)
+    ux = Lx / d
+    uy = Ly / d
+    r = d - lengths
+    cost = np.einsum("nm,nm->n", r, r)
+    bx = np.einsum("nm,nm->n", r, ux)
+    by = np.einsum("nm,nm->n", r, uy)
+    uxx = ux * ux
+    uxy = ux * uy
+    uyy = uy * uy
+    gxx = uxx.sum(axis=1)
+    gxy = uxy.sum(axis=1)
+    gyy = uyy.sum(axis=1)
+    q = r / d
+    q_sum = q.sum(axis=1)
+    hxx = gxx + q_sum - np.einsum("nm,nm->n", q, uxx)
+    hxy = gxy - np.einsum("nm,nm->n", q, uxy)
+    hyy = gyy + q_sum - np.einsum("nm,nm->n", q, uyy)
+    # round-off of the cost: each d_i carries ~eps * d_i, so sum r^2 carries ~2 eps sum |r_i| d_i
+    slack = 8.0 * _EPS * np.einsum("nm,nm->n", np.abs(r), d)
+    pd = (hxx > 0) & (hxx * hyy - hxy * hxy > 1e-12 * (hxx + hyy) ** 2)
+    hxx = np.where(pd, hxx, gxx)
+    hxy = np.where(pd, hxy, gxy)
+    hyy = np.where(pd, hyy, gyy)
+    return cost, slack, bx, by, hxx, hxy, hyy
+
+
 def solve_forward_kinematics(
     anchors: np.ndarray,
     lengths: np.ndarray,
@@ -148,11 +188,15 @@ def solve_forward_kinematics(
     tol_mm: float = 1e-11,
     max_iter: int = 60,
 ) -> ForwardKinematicsResult:
-    """Least-squares forward kinematics over the m lengths, batched Levenberg-Marquardt.
+    """Least-squares forward kinematics over the m lengths, batched damped Newton.
 
     Minimises sum_i (||a_i - P|| - l_i)^2 for every row of ``lengths`` ``(n, m)``. The default start
     is the centroid of the anchors, from which it converges for any pose inside their convex hull.
-    Never returns NaN: points that fail are flagged ``converged = False``.
+    Each step solves ``(H + lam tr(H)/2 I) dP = sum_i r_i u_i`` with the exact Hessian H (so the
+    convergence is quadratic also when a redundant mechanism's lengths do not meet in one point),
+    accepts it if the cost does not increase (beyond round-off), and adapts lam (Levenberg-Marquardt). A point is
+    converged when its step is below ``tol_mm``. Never returns NaN: points that fail are flagged
+    ``converged = False``.
     """
     lengths = np.asarray(lengths, dtype=np.float64)
     if lengths.ndim == 1:
@@ -166,53 +210,86 @@ def solve_forward_kinematics(
         raise ValueError(f"lengths row {row} is not finite")
     n = lengths.shape[0]
     a3 = _anchors(a, n)
+    shared = a3.shape[0] == 1
+    centroid = a3.mean(axis=1)  # (1 or n, 2)
     if P0 is None:
-        P = np.broadcast_to(a3.mean(axis=1), (n, 2)).copy()
+        P = np.broadcast_to(centroid, (n, 2)).copy()
     else:
         P = _points(P0, "P0").copy()
         if P.shape[0] == 1 and n > 1:
             P = np.repeat(P, n, axis=0)
-    lam = np.full(n, 1e-3)
-    eye = np.eye(2)
-    active = np.ones(n, dtype=bool)
+        if P.shape[0] != n:
+            raise ValueError(f"P0 must have shape (1, 2) or ({n}, 2), got {P.shape}")
+    Px, Py = P[:, 0].copy(), P[:, 1].copy()
+    AX, AY = a3[..., 0], a3[..., 1]
+    cost_all = np.empty(n)
     converged = np.zeros(n, dtype=bool)
 
-    def residual(Pb, ab, lb):
-        L = ab - Pb[:, None, :]
-        d = np.hypot(L[..., 0], L[..., 1])
-        return d - lb, L / d[..., None]
-
-    r, u = residual(P, a3, lengths)
-    cost = np.einsum("nm,nm->n", r, r)
+    # working set: indices still iterating, compacted only when it has halved (cheap indexing)
+    idx = np.arange(n)
+    w_ax, w_ay = (AX, AY) if shared else (AX[idx], AY[idx])
+    w_l, w_x, w_y = lengths, Px.copy(), Py.copy()
+    w_lam = np.full(n, 1e-3)
+    w_active = np.ones(n, dtype=bool)
+    cost, slack, bx, by, hxx, hxy, hyy = _fk_terms(w_ax, w_ay, w_x, w_y, w_l)
     it = 0
     for it in range(1, max_iter + 1):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
+        damp = w_lam * 0.5 * (hxx + hyy)
+        axx, ayy = hxx + damp, hyy + damp
+        det = axx * ayy - hxy * hxy
+        sx = (ayy * bx - hxy * by) / det
+        sy = (axx * by - hxy * bx) / det
+        sx[~w_active] = 0.0
+        sy[~w_active] = 0.0
+        nx, ny = w_x + sx, w_y + sy
+        c_new, slack_n, bx_n, by_n, hxx_n, hxy_n, hyy_n = _fk_terms(w_ax, w_ay, nx, ny, w_l)
+        step = np.sqrt(sx * sx + sy * sy)
+        # accept a non-increasing cost, up to its round-off (near the minimum the decrease of a
+        # Newton step is below the round-off of the cost)
+        better = w_active & (c_new <= cost + slack)
+        w_x = np.where(better, nx, w_x)
+        w_y = np.where(better, ny, w_y)
+        cost = np.where(better, c_new, cost)
+        slack = np.where(better, slack_n, slack)
+        bx = np.where(better, bx_n, bx)
+        by = np.where(better, by_n, by)
+        hxx = np.where(better, hxx_n, hxx)
+        hxy = np.where(better, hxy_n, hxy)
+        hyy = np.where(better, hyy_n, hyy)
+        w_lam = np.where(better, np.maximum(w_lam * 0.2, 1e-12), w_lam * 10.0)
+        small = w_active & (step < tol_mm)
+        done = small | (w_lam > 1e10)
+        done &= w_active
+        # a step below tolerance (accepted, or rejected at round-off level) means converged
+        conv_now = small & np.isfinite(step)
+        if np.any(done):
+            gi = idx[done]
+            converged[gi] = conv_now[done]
+            Px[gi], Py[gi], cost_all[gi] = w_x[done], w_y[done], cost[done]
+            w_active &= ~done
+        n_active = int(w_active.sum())
+        if n_active == 0:
             break
-        ai = a3 if a3.shape[0] == 1 else a3[idx]
-        ri, ui = r[idx], u[idx]
-        # dr/dP = -u^T, so the Gauss-Newton system is (U^T U + lam I) dP = U^T r
-        JtJ = np.einsum("nmi,nmj->nij", ui, ui)
-        g = np.einsum("nmi,nm->ni", ui, ri)
-        step = _solve2(JtJ + lam[idx, None, None] * (np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 2) * eye, g)
-        P_new = P[idx] + step
-        r_new, u_new = residual(P_new, ai, lengths[idx])
-        cost_new = np.einsum("nm,nm->n", r_new, r_new)
-        better = cost_new <= cost[idx]
-        acc = idx[better]
-        P[acc], r[acc], u[acc], cost[acc] = P_new[better], r_new[better], u_new[better], cost_new[better]
-        lam[acc] = np.maximum(lam[acc] * 0.2, 1e-12)
-        lam[idx[~better]] *= 10.0
-        step_norm = np.hypot(step[:, 0], step[:, 1])
-        done = (better & (step_norm < tol_mm)) | (lam[idx] > 1e10)
-        converged[idx[done & better]] = True
-        # a rejected step that is already below tolerance is converged as well
-        converged[idx[(~better) & (step_norm < tol_mm)]] = True
-        active[idx[done | (step_norm < tol_mm)]] = False
-    finite = np.all(np.isfinite(P), axis=1)
+        if n_active <= w_active.size // 2:
+            keep = w_active
+            idx = idx[keep]
+            if not shared:
+                w_ax, w_ay = w_ax[keep], w_ay[keep]
+            w_l, w_x, w_y, w_lam = w_l[keep], w_x[keep], w_y[keep], w_lam[keep]
+            cost, slack, bx, by = cost[keep], slack[keep], bx[keep], by[keep]
+            hxx, hxy, hyy = hxx[keep], hxy[keep], hyy[keep]
+            w_active = np.ones(idx.size, dtype=bool)
+    if np.any(w_active):  # ran out of iterations
+        gi = idx[w_active]
+        Px[gi], Py[gi], cost_all[gi] = w_x[w_active], w_y[w_active], cost[w_active]
+    P = np.stack([Px, Py], axis=1)
+    finite = np.all(np.isfinite(P), axis=1) & np.isfinite(cost_all)
     converged &= finite
-    P[~finite] = a3.mean(axis=1)[0] if a3.shape[0] == 1 else a3.mean(axis=1)[~finite]
-    rms = np.sqrt(cost / m)
+    if not np.all(finite):
+        bad = ~finite
+        P[bad] = centroid[0] if shared else centroid[bad]
+        cost_all[bad] = np.inf
+    rms = np.sqrt(cost_all / m)
     inside = _inside_hull(a3.mean(axis=0), P)
     return ForwardKinematicsResult(P, rms, converged, inside, it)
 

@@ -68,7 +68,7 @@ def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Mechanism:
     """The mechanism as designed (nominal). Immutable and validated at construction.
 

@@ -73,8 +73,8 @@ class GeometricCompensation(CommandLayer):
 
     - ``solver="analytic"`` (the reference): inverse kinematics on the identified model;
     - ``solver=<optimizer name>`` (``"issa"`` is the paper's): for every target, the correction
-      dl'' minimising Phi = ||P_model(l + dl'') - P|| (Eq. 25) with the first-order model of
-      Eq. 22, P_model(l + dl'') = P_model(l) - J^+ dl'', searched in [-max_correction, max_correction]^m
+      dl'' minimising Phi (Eq. 25 with the first-order model of Eq. 22 plus the cables'
+      internal-stretch inconsistency, see :class:`CorrectionProblem`), searched in [-max_correction, max_correction]^m
       with ``budget`` objective evaluations per target. With ``shift_fraction`` > 0 the optimiser
       works in shifted coordinates y = dl'' - o, o uniform in +-shift_fraction * max_correction
       per coordinate (drawn from ``optimizer_seed``): the optimum moves away from the origin, which
@@ -163,36 +163,65 @@ class GeometricCompensation(CommandLayer):
 
 
 class CorrectionProblem:
-    """Phi(dl'') = ||e0 - J^+ dl''|| for one target (Eq. 22, 25), batched over candidates.
+    """Phi(dl'') for one target (Eq. 22, 25), batched over candidate corrections ``(k, m)``.
 
-    ``e0`` is the identified model's predicted position error of the uncorrected command and J^+
-    its pseudo-inverse at the target; the minimiser is the cable-length correction dl''. Also
-    exposes ``residuals`` (the 2-vector) for least-squares solvers.
+    Eq. 22 predicts the position error after a cable-length correction dl'' as e0 - J^+ dl''
+    (``e0``: the identified model's predicted error of the uncorrected command, J^+ its
+    pseudo-inverse at the target). On a redundant mechanism (m > 2) that leaves an (m - 2)-D null
+    space of J^+: corrections that no rigid model sees but that stretch the cables against each
+    other, so a real (elastic) machine answers them with tension changes, slack and position
+    errors. Phi therefore adds that inconsistency, (I - J J^+) dl'' (mm of internal stretch), to
+    Eq. 25's position error:
+
+        Phi(dl'') = sqrt(||e0 - J^+ dl''||^2 + ||(I - J J^+) dl''||^2)
+
+    whose unique minimiser is dl'' = J e0 with Phi = 0 (so optimisers are scored against a known
+    optimum). ``residuals`` returns the (2 + m)-vector for least-squares solvers.
     """
 
-    def __init__(self, lengths_mm: np.ndarray, e0_mm: np.ndarray, Jp: np.ndarray, bound_mm: float):
+    def __init__(self, lengths_mm: np.ndarray, e0_mm: np.ndarray, J: np.ndarray, bound_mm: float):
         self.lengths_mm = lengths_mm
         self.e0_mm = e0_mm
-        self.Jp = Jp
+        self.J = J
+        self.Jp = kinematics.pseudo_inverse(J[None])[0]
+        self.inconsistency = np.eye(J.shape[0]) - J @ self.Jp
         m = lengths_mm.shape[0]
         self.bounds = np.tile([-bound_mm, bound_mm], (m, 1))
 
+    @property
+    def solution(self) -> np.ndarray:
+        """The exact minimiser J e0."""
+        return self.J @ self.e0_mm
+
     def residuals(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(X)
-        return self.e0_mm[None, :] - X @ self.Jp.T
-
-    def shifted(self, offset_mm: np.ndarray) -> "CorrectionProblem":
-        """The same problem in coordinates y = dl'' - o: Phi_o(y) = Phi(y + o), bounds moved by -o."""
-        if not np.any(offset_mm):
-            return self
-        e0 = self.e0_mm - self.Jp @ offset_mm
-        out = CorrectionProblem(self.lengths_mm, e0, self.Jp, 0.0)
-        out.bounds = self.bounds - np.asarray(offset_mm)[:, None]
-        return out
+        return np.concatenate([self.e0_mm[None, :] - X @ self.Jp.T, X @ self.inconsistency.T], axis=1)
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         r = self.residuals(X)
-        return np.hypot(r[:, 0], r[:, 1])
+        return np.sqrt(np.einsum("ki,ki->k", r, r))
+
+    def shifted(self, offset_mm: np.ndarray) -> "CorrectionProblem":
+        """The same problem in coordinates y = dl'' - o: Phi_o(y) = Phi(y + o), bounds moved by -o."""
+        offset_mm = np.asarray(offset_mm, dtype=np.float64)
+        if not np.any(offset_mm):
+            return self
+        return _ShiftedProblem(self, offset_mm)
+
+
+class _ShiftedProblem(CorrectionProblem):
+    def __init__(self, inner: CorrectionProblem, offset_mm: np.ndarray):
+        self.__dict__.update(inner.__dict__)
+        self.offset_mm = offset_mm
+        self.bounds = inner.bounds - offset_mm[:, None]
+        self._inner = inner
+
+    @property
+    def solution(self) -> np.ndarray:
+        return self._inner.solution - self.offset_mm
+
+    def residuals(self, X: np.ndarray) -> np.ndarray:
+        return self._inner.residuals(np.atleast_2d(X) + self.offset_mm)
 
 
 def correction_problems(model, anchors_mm, points_mm, bound_mm) -> list[CorrectionProblem]:
@@ -200,8 +229,8 @@ def correction_problems(model, anchors_mm, points_mm, bound_mm) -> list[Correcti
     pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
     lengths = kinematics.inverse_kinematics(anchors_mm, pts)
     e0 = model.predict(lengths) - pts
-    Jp = kinematics.pseudo_inverse(kinematics.jacobian(model.anchors_mm, pts))
-    return [CorrectionProblem(lengths[i], e0[i], Jp[i], bound_mm) for i in range(len(pts))]
+    J = kinematics.jacobian(model.anchors_mm, pts)
+    return [CorrectionProblem(lengths[i], e0[i], J[i], bound_mm) for i in range(len(pts))]
 
 
 class GridIDWCompensation(CommandLayer):

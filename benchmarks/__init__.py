@@ -1,0 +1,1 @@
+"""Benchmarks of cdpm-env (run as ``python -m benchmarks.<name>``)."""

@@ -1,0 +1,113 @@
+"""Speed of the pymunk fidelity on the paper's circle, and its settling time.
+
+    python benchmarks/bench_dynamics.py [--repeats 5]
+
+The circle of Section 3.2.2 (x = 200 sin(0.8 pi t), y = 200 cos(0.8 pi t), t in [0, 2.5] s, step
+0.05 s: 51 samples, ramped linearly between samples, 1 ms substeps) on a li2023-like truth with
+friction, run ``--repeats`` times; reports the best and median wall time, the real-time factor
+(simulated seconds per wall second), substeps per second, and the settling time after a 50 mm step
+and after each of 10 random static points (tolerance 1e-3 mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+from cdpm_env.dynamics import DynamicSimulator
+from cdpm_env.mechanism import li2023
+
+
+def truth(seed: int = 0, friction_N: float = 2.0, radius_mm: float = 0.0) -> SimpleNamespace:
+    mech = li2023()
+    rng = np.random.default_rng(seed)
+    return SimpleNamespace(
+        anchors_mm=mech.anchors_mm + 3.0 * rng.standard_normal((4, 2)),
+        zero_length_mm=3.0 * rng.standard_normal(4),
+        EA_N=np.full(4, mech.cable_EA_N),
+        friction_N=np.full(4, friction_N),
+        drive_segment_mm=600.0,
+        pulley_radius_mm=radius_mm,
+        damping_N_s_per_mm=0.03,
+    )
+
+
+def commands(P: np.ndarray) -> np.ndarray:
+    mech = li2023()
+    d = mech.anchors_mm[None, :, :] - P[:, None, :]
+    L = np.hypot(d[..., 0], d[..., 1])
+    return mech.command_from_geometric(L)
+
+
+def bench_circle(repeats: int, radius_mm: float = 0.0) -> dict:
+    t = np.arange(51) * 0.05
+    P = np.column_stack([200 * np.sin(0.8 * np.pi * t), 200 * np.cos(0.8 * np.pi * t)])
+    c = commands(P)
+    sim = DynamicSimulator(truth(radius_mm=radius_mm), li2023().mass_kg)
+    walls = []
+    for _ in range(repeats):
+        sim.reset(position_mm=P[0], command_mm=c[0])
+        t0 = time.perf_counter()
+        res = sim.run(c, period_s=0.05)
+        walls.append(time.perf_counter() - t0)
+    sim_s = 51 * 0.05
+    best, med = min(walls), statistics.median(walls)
+    err = np.hypot(*(res.position_mm - P).T)
+    return {
+        "radius_mm": radius_mm,
+        "wall_best_s": best,
+        "wall_median_s": med,
+        "x_real_time_best": sim_s / best,
+        "x_real_time_median": sim_s / med,
+        "substeps_per_s": sim_s / sim.dt_s / med,
+        "circle_error_max_mm": float(err.max()),
+    }
+
+
+def bench_settle() -> dict:
+    sim = DynamicSimulator(truth(), li2023().mass_kg)
+    c0 = commands(np.array([[0.0, 0.0], [50.0, 0.0]]))
+    sim.reset(command_mm=c0[0])
+    sim.settle(c0[:1], tol_mm=1e-6)
+    step = sim.settle(c0[1:], tol_mm=1e-3)
+    rng = np.random.default_rng(1)
+    P = np.column_stack([rng.uniform(-400, 400, 10), rng.uniform(-600, 600, 10)])
+    t0 = time.perf_counter()
+    pts = sim.settle(commands(P), tol_mm=1e-3, max_s=3.0)
+    wall = time.perf_counter() - t0
+    return {
+        "step_50mm_settle_s": float(step.settle_time_s[0]),
+        "random_points_settle_s_median": float(np.median(pts.settle_time_s)),
+        "random_points_settle_s_max": float(np.max(pts.settle_time_s)),
+        "random_points_all_settled": bool(pts.settled.all()),
+        "random_points_wall_s_per_point": wall / 10,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    for r in (0.0, 20.0):
+        out = bench_circle(args.repeats, r)
+        print(
+            f"circle 2.55 s, pulley radius {r:g} mm: best {out['wall_best_s'] * 1e3:.1f} ms, "
+            f"median {out['wall_median_s'] * 1e3:.1f} ms -> {out['x_real_time_median']:.0f}x real "
+            f"time (best {out['x_real_time_best']:.0f}x), {out['substeps_per_s'] / 1e3:.0f} k "
+            f"substeps/s; max tracking error {out['circle_error_max_mm']:.2f} mm"
+        )
+    s = bench_settle()
+    print(
+        f"settling to 1e-3 mm: 50 mm step {s['step_50mm_settle_s']:.3f} s; 10 random points median "
+        f"{s['random_points_settle_s_median']:.3f} s, max {s['random_points_settle_s_max']:.3f} s "
+        f"(all settled: {s['random_points_all_settled']}), "
+        f"{s['random_points_wall_s_per_point'] * 1e3:.1f} ms wall per point"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""Speed of the batched quasi-static equilibrium against a per-point scipy.optimize.root loop.
+
+    OPENBLAS_NUM_THREADS=1 python -m benchmarks.bench_statics [--n 200000] [--n-scipy 300]
+
+Workload: a li2023 truth (exit-point and zero-length errors of 3 mm, EA 5000 N +- 5 %), nominal
+pretension commands for points uniform in +-600 x +-900 mm (most of the frame, some cables slack
+near the edges), 1e-9 N tolerance. The batched solver runs on all ``--n`` points (best of
+``--repeats``); ``scipy.optimize.root`` (method "hybr", analytic Jacobian, xtol 1e-12, started
+at the same trilateration point) solves ``--n-scipy`` points one by one, and its time is
+extrapolated per point. Prints equilibria per second of both and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from scipy.optimize import root
+
+from cdpm_env.kinematics import inverse_kinematics
+from cdpm_env.mechanism import li2023
+from cdpm_env.statics import START_STRAIN, solve_equilibrium, trilateration
+
+
+def problem(n: int, seed: int = 0):
+    mech = li2023()
+    rng = np.random.default_rng(seed)
+    a = mech.anchors_mm + 3.0 * rng.standard_normal((4, 2))
+    EA = mech.cable_EA_N * (1 + 0.05 * rng.standard_normal(4))
+    P = np.column_stack([rng.uniform(-600, 600, n), rng.uniform(-900, 900, n)])
+    l0 = mech.command_from_geometric(inverse_kinematics(mech.anchors_mm, P))
+    l0 = l0 + 3.0 * rng.standard_normal(4)
+    return a, l0, EA, mech.weight_N
+
+
+def scipy_one(a, l0, EA, w, x0):
+    k = EA / l0
+
+    def fun(p):
+        L = a - p
+        d = np.sqrt((L * L).sum(axis=1))
+        u = L / d[:, None]
+        s = np.maximum(d - l0, 0.0)
+        T = k * s
+        F = (T[:, None] * u).sum(axis=0) + w
+        g = np.where(s > 0, T / d, 0.0)
+        q = np.where(s > 0, k, 0.0) - g
+        H = (q[:, None, None] * u[:, :, None] * u[:, None, :]).sum(axis=0) + g.sum() * np.eye(2)
+        return F, -H  # dF/dP = -H
+
+    return root(fun, x0, jac=True, method="hybr", options={"xtol": 1e-12})
+
+
+def run(n: int = 200_000, n_scipy: int = 300, repeats: int = 3) -> dict:
+    a, l0, EA, w = problem(n)
+    solve_equilibrium(a, l0[:1000], EA, w)  # warm up
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        eq = solve_equilibrium(a, l0, EA, w)
+        best = min(best, time.perf_counter() - t0)
+    start = trilateration(a, l0[:n_scipy] * (1 + START_STRAIN))
+    t0 = time.perf_counter()
+    sol = [scipy_one(a, l0[i], EA, w, start[i]) for i in range(n_scipy)]
+    t_scipy = (time.perf_counter() - t0) / n_scipy
+    P_scipy = np.array([s.x for s in sol])
+    agree = float(np.abs(P_scipy - eq.position_mm[:n_scipy]).max())
+    out = {
+        "n": n,
+        "batched_eq_per_s": n / best,
+        "scipy_root_eq_per_s": 1.0 / t_scipy,
+        "ratio": (n / best) * t_scipy,
+        "converged_fraction": float(eq.converged.mean()),
+        "max_residual_N": float(eq.residual_N.max()),
+        "max_iterations": int(eq.iterations),
+        "slack_fraction": float(eq.slack.mean()),
+        "scipy_max_position_difference_mm": agree,
+    }
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=200_000)
+    ap.add_argument("--n-scipy", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    r = run(args.n, args.n_scipy, args.repeats)
+    print(f"batched Newton   : {r['batched_eq_per_s']:12.0f} equilibria/s (n = {r['n']}, "
+          f"converged {r['converged_fraction']:.4f}, max |F| {r['max_residual_N']:.2e} N, "
+          f"<= {r['max_iterations']} iterations, {100 * r['slack_fraction']:.1f} % cables slack)")
+    print(f"scipy root loop  : {r['scipy_root_eq_per_s']:12.0f} equilibria/s")
+    print(f"ratio            : {r['ratio']:12.0f} x")
+    print(f"max |P_scipy - P|: {r['scipy_max_position_difference_mm']:.2e} mm")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,297 @@
+"""Quasi-static equilibrium of the end-effector on elastic, tension-only cables under gravity.
+
+For free lengths l0 (n, m) the equilibrium minimises the convex potential
+
+    V(P) = sum_i EA_i / (2 l0_i) * max(0, lambda_i(P) - l0_i)^2 - w . P
+
+(lambda_i convex in P, so V is convex and, with m >= 3 non-collinear exit points, coercive: an
+equilibrium always exists, though possibly outside the frame). grad V = -F with
+F = sum_i T_i u_i + w the force balance, and the Hessian is
+
+    H = sum_taut [ k_i u_i u_i^T + T_i / t_i (I - u_i u_i^T) ],   k_i = EA_i / l0_i.
+
+The solver is a batched Newton method on F = 0: step dP = (H + mu I)^-1 F with a backtracking line
+search on V. The regularisation ``mu = |F| / 200 mm`` bounds the step to about 200 mm where H is
+singular (fewer than two independent taut cables; a cable exactly at zero tension contributes
+k u u^T only) and vanishes at the solution, so the final convergence stays quadratic. V is
+evaluated relative to the current point (spring energy change minus w . step), so the line search
+is not blinded by the cancellation in w . P.
+
+Start: ``P0`` if given, else a linear trilateration of the free lengths stretched by a typical
+working strain ``START_STRAIN`` = 0.002 (the least-squares solution of ||a_i - P||^2 = l_i^2 after
+subtracting the mean equation: one 2 x m matrix product, exact for consistent rigid lengths, i.e.
+the rigid forward kinematics in closed form and far cheaper than an iterative FK). The start only
+changes the iteration count (typically 5 Newton steps from it to 1e-9 N).
+
+Convergence: |F| <= max(tol_N, 32 eps sum_i EA_i), the second term being the force resolution of
+float64 positions (one ulp of a length times the stiffness); it matters only for nearly rigid
+cables (EA ~ 1e9 N gives ~3e-5 N, i.e. 5e-11 mm). Points that do not converge within ``max_iter``
+are flagged ``converged = False``; the solver never returns NaN.
+
+The work is done in chunks of rows that fit in cache, with the 2 x 2 algebra written out; rows that
+have converged are frozen (their step is multiplied by 0) and the working set is compacted when
+less than half of it is still active.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cables import PulleyLayout, _geometry
+
+EPS = np.finfo(np.float64).eps
+REG_LENGTH_MM = 200.0
+CHUNK_ROWS = 8192
+START_STRAIN = 2e-3
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """Per-point outcome of :func:`solve_equilibrium`.
+
+    position_mm (n, 2), tensions_N (n, m) (>= 0), slack (n, m) bool (tension exactly 0),
+    residual_N (n,) |sum T_i u_i + w|, converged (n,) bool, iterations (max over points).
+    """
+
+    position_mm: np.ndarray
+    tensions_N: np.ndarray
+    slack: np.ndarray
+    residual_N: np.ndarray
+    converged: np.ndarray
+    iterations: int
+
+
+def trilateration(anchors_mm: np.ndarray, lengths_mm: np.ndarray) -> np.ndarray:
+    """Linear least-squares position (n, 2) for lengths (n, m): ||a_i - P||^2 = l_i^2 minus the mean
+    equation, solved once for all rows (exact when the lengths are consistent)."""
+    a = np.asarray(anchors_mm, dtype=np.float64)
+    L = np.asarray(lengths_mm, dtype=np.float64)
+    A = -2.0 * (a - a.mean(axis=0))
+    a2 = np.einsum("ij,ij->i", a, a)
+    M = np.linalg.pinv(A)  # (2, m)
+    L2 = L * L
+    b = L2 - L2.mean(axis=1, keepdims=True) - (a2 - a2.mean())
+    return b @ M.T
+
+
+def _evaluate(lay, ax, ay, px, py, l0, kk):
+    """Geometry, tensions and force sums at positions ``px``, ``py`` (n,).
+
+    Arrays are cable-major, (m, n): the sums over cables are m - 1 contiguous vector additions.
+    Returns lam, ux, uy, t, T, s (stretch, >= 0), Fx, Fy (spring forces, (n,)), Vs (energy, (n,)).
+    """
+    if lay.radius_mm == 0.0:
+        ux = ax - px
+        uy = ay - py
+        lam = ux * ux
+        t = uy * uy
+        lam += t
+        np.sqrt(lam, out=lam)
+        np.divide(1.0, lam, out=t)
+        ux *= t
+        uy *= t
+        t = lam
+    else:
+        lam, u, t = _geometry(lay, px[:, None], py[:, None])
+        lam, t = lam.T, t.T
+        ux = u[..., 0].T
+        uy = u[..., 1].T
+    s = lam - l0
+    np.maximum(s, 0.0, out=s)
+    T = kk * s
+    tmp = T * s
+    Vs = tmp.sum(axis=0)
+    Vs *= 0.5
+    np.multiply(T, ux, out=tmp)
+    Fx = tmp.sum(axis=0)
+    np.multiply(T, uy, out=tmp)
+    Fy = tmp.sum(axis=0)
+    return lam, ux, uy, t, T, s, Fx, Fy, Vs
+
+
+def _solve_chunk(lay, l0, EA, wx, wy, P0, tol, max_iter):
+    """Newton iterations for one chunk; ``l0`` is cable-major (m, n), ``P0`` (n, 2)."""
+    m, n = l0.shape
+    ax = lay.anchors_mm[:, 0:1] if lay.radius_mm == 0.0 else None
+    ay = lay.anchors_mm[:, 1:2] if lay.radius_mm == 0.0 else None
+    kk = EA[:, None] / l0
+    vtol = 16.0 * EPS
+    out_P = np.empty((n, 2))
+    out_T = np.empty((m, n))
+    out_s = np.empty((m, n))
+    out_F = np.empty(n)
+
+    rows = np.arange(n)  # working set -> original rows
+    px = P0[:, 0].copy()
+    py = P0[:, 1].copy()
+    L0 = l0
+    _, ux, uy, t, T, s, Fx, Fy, Vs = _evaluate(lay, ax, ay, px, py, L0, kk)
+    Fx += wx
+    Fy += wy
+    it = 0
+    for it in range(1, max_iter + 1):
+        fn = np.sqrt(Fx * Fx + Fy * Fy)
+        done = fn <= tol
+        ndone = int(np.count_nonzero(done))
+        if ndone == done.size:
+            it -= 1
+            break
+        # compact the working set when less than half of it is active
+        if ndone * 2 > done.size:
+            keep = ~done
+            r = rows[done]
+            out_P[r, 0] = px[done]
+            out_P[r, 1] = py[done]
+            out_T[:, r] = T[:, done]
+            out_s[:, r] = s[:, done]
+            out_F[r] = fn[done]
+            rows = rows[keep]
+            px, py, L0, kk = px[keep], py[keep], L0[:, keep], kk[:, keep]
+            ux, uy, t, T, s = ux[:, keep], uy[:, keep], t[:, keep], T[:, keep], s[:, keep]
+            Fx, Fy, Vs, fn = Fx[keep], Fy[keep], Vs[keep], fn[keep]
+            done = np.zeros(rows.size, dtype=bool)
+        # roundoff of V: one ulp of each length times its tension
+        TL = (T * t).sum(axis=0)
+        # Hessian H = sum (k_taut - g) u u^T + sum(g) I, g = T / t (buffers reused in place)
+        g = T / t
+        q = np.multiply(kk, s > 0.0)
+        q -= g
+        G = g.sum(axis=0)
+        G += fn * (1.0 / REG_LENGTH_MM)
+        qx = np.multiply(q, ux, out=g)
+        tmp = qx * ux
+        Hxx = tmp.sum(axis=0)
+        np.multiply(qx, uy, out=tmp)
+        Hxy = tmp.sum(axis=0)
+        q *= uy
+        q *= uy
+        Hyy = q.sum(axis=0)
+        Hxx += G
+        Hyy += G
+        det = Hxx * Hyy - Hxy * Hxy
+        scale = (~done) / det
+        dPx = (Hyy * Fx - Hxy * Fy) * scale
+        dPy = (Hxx * Fy - Hxy * Fx) * scale
+        # full Newton step; backtrack only the rows whose potential did not decrease
+        npx = px + dPx
+        npy = py + dPy
+        ev = _evaluate(lay, ax, ay, npx, npy, L0, kk)
+        dV = ev[8] - Vs - (wx * dPx + wy * dPy)
+        bad = dV > vtol * (TL + 1.0)
+        if bad.any():  # near the solution V is at its roundoff: accept a residual decrease
+            bad &= np.hypot(ev[6] + wx, ev[7] + wy) >= fn
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            ev = list(ev)
+            alpha = np.ones(idx.size)
+            sub_ok = np.zeros(idx.size, dtype=bool)
+            Li, ki, Vi, TLi = L0[:, idx], kk[:, idx], Vs[idx], TL[idx]
+            for _ in range(40):
+                alpha = np.where(sub_ok, alpha, alpha * 0.5)
+                tx = px[idx] + alpha * dPx[idx]
+                ty = py[idx] + alpha * dPy[idx]
+                e2 = _evaluate(lay, ax, ay, tx, ty, Li, ki)
+                d2 = e2[8] - Vi - alpha * (wx * dPx[idx] + wy * dPy[idx])
+                sub_ok = d2 <= vtol * (TLi + 1.0)
+                if sub_ok.all():
+                    break
+            npx[idx] = tx
+            npy[idx] = ty
+            for j in range(6):
+                ev[j][:, idx] = e2[j]
+            for j in range(6, 9):
+                ev[j][idx] = e2[j]
+        px, py = npx, npy
+        _, ux, uy, t, T, s, Fx, Fy, Vs = ev
+        Fx = Fx + wx
+        Fy = Fy + wy
+    out_P[rows, 0] = px
+    out_P[rows, 1] = py
+    out_T[:, rows] = T
+    out_s[:, rows] = s
+    out_F[rows] = np.sqrt(Fx * Fx + Fy * Fy)
+    return out_P, out_T, out_s, out_F, it
+
+
+def _residual(lay, P, T, w):
+    """|sum_i T_i u_i + w| (n,) from positions (n, 2) and tensions (n, m)."""
+    _, u, _ = _geometry(lay, P[:, 0:1], P[:, 1:2])
+    Fx = (T * u[..., 0]).sum(axis=1) + w[0]
+    Fy = (T * u[..., 1]).sum(axis=1) + w[1]
+    return np.hypot(Fx, Fy)
+
+
+def solve_equilibrium(
+    anchors_mm: np.ndarray,
+    free_length_mm: np.ndarray,
+    EA_N: np.ndarray,
+    weight_N: np.ndarray,
+    pulley_radius_mm: float = 0.0,
+    P0: np.ndarray | None = None,
+    tol_N: float = 1e-9,
+    *,
+    max_iter: int = 60,
+) -> Equilibrium:
+    """Equilibrium positions of the end-effector for every row of free lengths.
+
+    Parameters
+    ----------
+    anchors_mm : (m, 2) true exit points (tangent points at the home pose if the radius is > 0).
+    free_length_mm : (n, m) unstretched effector-side lengths l0 (> 0), mm.
+    EA_N : (m,) axial stiffness of each cable, N (or a scalar).
+    weight_N : (2,) gravity force on the end-effector, N.
+    pulley_radius_mm : pulley radius (see :mod:`cdpm_env.cables`).
+    P0 : optional (n, 2) or (2,) start; default the trilateration of ``free_length_mm``.
+    tol_N : residual force tolerance, N.
+    """
+    lay = PulleyLayout.build(anchors_mm, pulley_radius_mm)
+    m = lay.anchors_mm.shape[0]
+    l0 = np.asarray(free_length_mm, dtype=np.float64)
+    if l0.ndim == 1:
+        l0 = l0[None, :]
+    if l0.ndim != 2 or l0.shape[1] != m:
+        raise ValueError(f"free_length_mm must have shape (n, {m}), got {l0.shape}")
+    if not np.all(np.isfinite(l0)):
+        row = int(np.argwhere(~np.isfinite(l0))[0, 0])
+        raise ValueError(f"free_length_mm row {row} is not finite")
+    if np.any(l0 <= 0):
+        row = int(np.argwhere(l0 <= 0)[0, 0])
+        raise ValueError(f"free_length_mm row {row} has a non-positive length")
+    EA = np.broadcast_to(np.asarray(EA_N, dtype=np.float64), (m,))
+    if not np.all(np.isfinite(EA)) or np.any(EA <= 0):
+        raise ValueError("EA_N must be finite and > 0")
+    w = np.asarray(weight_N, dtype=np.float64).reshape(2)
+    n = l0.shape[0]
+    if P0 is None:
+        start = trilateration(lay.anchors_mm, l0 * (1.0 + START_STRAIN))
+    else:
+        start = np.asarray(P0, dtype=np.float64)
+        if start.shape == (2,):
+            start = np.broadcast_to(start, (n, 2))
+        if start.shape != (n, 2) or not np.all(np.isfinite(start)):
+            raise ValueError(f"P0 must be finite with shape ({n}, 2) or (2,), got {start.shape}")
+    tol = max(float(tol_N), 32.0 * EPS * float(EA.sum()))
+    P = np.empty((n, 2))
+    residual = np.empty(n)
+    T = np.empty((n, m))
+    taut = np.empty((n, m), dtype=bool)
+    iters = 0
+    l0T = np.ascontiguousarray(l0.T)
+    for lo in range(0, n, CHUNK_ROWS):
+        hi = min(n, lo + CHUNK_ROWS)
+        Pc, Tc, sc, residual[lo:hi], it = _solve_chunk(
+            lay, l0T[:, lo:hi], EA, w[0], w[1], start[lo:hi], tol, max_iter
+        )
+        P[lo:hi] = Pc
+        T[lo:hi] = Tc.T
+        taut[lo:hi] = (sc > 0.0).T
+        iters = max(iters, it)
+    ok = np.isfinite(residual) & np.all(np.isfinite(P), axis=1)
+    if not ok.all():  # never hand out NaN: fall back to the start, flagged
+        P[~ok] = np.where(np.isfinite(start[~ok]), start[~ok], 0.0)
+        T[~ok] = 0.0
+        residual[~ok] = np.inf
+    conv = ok & (residual <= tol)
+    return Equilibrium(P, T, ~taut, residual, conv, iters)

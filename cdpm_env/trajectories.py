@@ -1,0 +1,164 @@
+"""Target trajectories of Li et al. 2023 and the square grid of the IDW compensation, in mm.
+
+* :func:`circle` — the simulation trajectory of Section 3.2.2, ``x = 200 sin(0.8 pi t)``,
+  ``y = 200 cos(0.8 pi t)``, t = 0, 0.05, ..., 2.5 s: 51 points including both ends. At t = 2.5 s
+  the phase is 2 pi, so the last point repeats the first, (0, 200): a closed circle.
+* :func:`line_p2p3` — the ISO 9283 test line of Section 4.2: P2P3 = 0.8 x C1C3 on the diagonal
+  of the 520 mm test square with C1 = (-260, 260), C3 = (260, -260), centred on the square's
+  centre (the world origin), so P2 = (-208, 208) and P3 = (208, -208); 50 points including both.
+* :func:`static_points` — points drawn uniformly in the test square (Section 4.3's 50 static
+  points), from a ``numpy.random.Generator``.
+
+Grid (Section 3.3, Eq. 26-29): square cells of side ``grid_mm`` aligned to the world origin;
+cell ``(i, j)`` is ``[i g, (i+1) g) x [j g, (j+1) g)``, i.e. ``i = floor(x / g)``. The cell is
+closed at its lower-left edges and open at its upper-right ones, so a point exactly on an edge
+(or a vertex) belongs to the cell above / to the right of it, deterministically.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SQUARE_SIDE_MM = 520.0
+C1_MM = (-260.0, 260.0)
+C3_MM = (260.0, -260.0)
+LINE_FRACTION = 0.8
+CIRCLE_RADIUS_MM = 200.0
+CIRCLE_OMEGA_RAD_S = 0.8 * np.pi
+CIRCLE_DURATION_S = 2.5
+CIRCLE_STEP_S = 0.05
+NAMES = ("line", "circle", "static")
+
+
+def circle_times_s() -> np.ndarray:
+    """The 51 sample times of the circle, 0 to 2.5 s in steps of 0.05 s (Section 3.2.2)."""
+    n = round(CIRCLE_DURATION_S / CIRCLE_STEP_S) + 1
+    return np.arange(n) * CIRCLE_STEP_S
+
+
+def circle(times_s: np.ndarray | None = None) -> np.ndarray:
+    """The circle of Section 3.2.2, ``(n, 2)`` mm: ``(200 sin(0.8 pi t), 200 cos(0.8 pi t))``.
+
+    ``times_s`` defaults to :func:`circle_times_s` (51 points, first and last both (0, 200)).
+    """
+    t = circle_times_s() if times_s is None else np.asarray(times_s, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(t)):
+        raise ValueError("times_s must be finite")
+    phase = CIRCLE_OMEGA_RAD_S * t
+    return CIRCLE_RADIUS_MM * np.stack([np.sin(phase), np.cos(phase)], axis=1)
+
+
+def line_endpoints() -> tuple[np.ndarray, np.ndarray]:
+    """P2, P3 of the ISO 9283 test line: the middle 0.8 of the diagonal C1C3 (Section 4.2)."""
+    c1, c3 = np.array(C1_MM), np.array(C3_MM)
+    centre = 0.5 * (c1 + c3)
+    half = 0.5 * LINE_FRACTION * (c3 - c1)
+    return centre - half, centre + half
+
+
+def line_p2p3(n: int = 50) -> np.ndarray:
+    """``n`` equally spaced points from P2 = (-208, 208) to P3 = (208, -208), both included."""
+    n = int(n)
+    if n < 2:
+        raise ValueError(f"n must be >= 2, got {n}")
+    p2, p3 = line_endpoints()
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    return p2 + s * (p3 - p2)
+
+
+def static_points(
+    n: int = 50, seed: int | np.random.Generator = 0, side_mm: float = SQUARE_SIDE_MM
+) -> np.ndarray:
+    """``n`` points uniform in the ``side_mm`` square centred on the origin, ``(n, 2)`` mm.
+
+    ``seed`` is an int (fed to ``numpy.random.default_rng``) or a Generator that is used as is.
+    """
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not (np.isfinite(side_mm) and side_mm > 0):
+        raise ValueError(f"side_mm must be finite and > 0, got {side_mm}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    half = 0.5 * side_mm
+    return rng.uniform(-half, half, size=(n, 2))
+
+
+def named(name: str, **kwargs) -> np.ndarray:
+    """The trajectory called ``"line"``, ``"circle"`` or ``"static"`` (kwargs go to its function)."""
+    if name == "line":
+        return line_p2p3(**kwargs)
+    if name == "circle":
+        return circle(**kwargs)
+    if name == "static":
+        return static_points(**kwargs)
+    raise ValueError(f"unknown trajectory {name!r}; known: {list(NAMES)}")
+
+
+def _grid(grid_mm: float) -> float:
+    g = float(grid_mm)
+    if not (np.isfinite(g) and g > 0):
+        raise ValueError(f"grid_mm must be finite and > 0, got {grid_mm}")
+    return g
+
+
+def _points(points_mm: np.ndarray) -> np.ndarray:
+    P = np.asarray(points_mm, dtype=np.float64)
+    if P.ndim == 1 and P.shape == (2,):
+        P = P[None, :]
+    if P.ndim != 2 or P.shape[1] != 2:
+        raise ValueError(f"points_mm must have shape (n, 2), got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        row = int(np.argwhere(~np.isfinite(P))[0, 0])
+        raise ValueError(f"points_mm row {row} is not finite")
+    return P
+
+
+def grid_cells(points_mm: np.ndarray, grid_mm: float) -> np.ndarray:
+    """Integer indices ``(n, 2)`` of the grid cells containing the points: ``floor(p / g)``.
+
+    Corrected by one where rounding would break ``i g <= x < (i+1) g`` as evaluated in floating
+    point, so that every point lies inside the cell whose vertices :func:`cell_vertices` returns.
+    """
+    P = _points(points_mm)
+    g = _grid(grid_mm)
+    idx = np.floor(P / g)
+    idx -= idx * g > P
+    idx += (idx + 1) * g <= P
+    return idx.astype(np.int64)
+
+
+def cell_vertices(cells: np.ndarray, grid_mm: float) -> np.ndarray:
+    """The 4 vertices ``(n, 4, 2)`` mm of each cell ``(n, 2)``, counter-clockwise from the
+    lower-left: ``(i, j), (i+1, j), (i+1, j+1), (i, j+1)`` times ``grid_mm``."""
+    c = np.asarray(cells)
+    if c.ndim == 1 and c.shape == (2,):
+        c = c[None, :]
+    if c.ndim != 2 or c.shape[1] != 2:
+        raise ValueError(f"cells must have shape (n, 2), got {c.shape}")
+    g = _grid(grid_mm)
+    return _corner_indices(c.astype(np.int64)) * g
+
+
+_CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.int64)
+
+
+def _corner_indices(cells: np.ndarray) -> np.ndarray:
+    return cells[:, None, :] + _CORNERS[None, :, :]
+
+
+def unique_vertices(points_mm: np.ndarray, grid_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices of all cells that contain the points, without duplicates.
+
+    Returns ``(vertices_mm (k, 2), index (n, 4))``: the vertices in row-major order (ascending y,
+    then ascending x, on the integer grid, so the order does not depend on the order of the
+    points), and for each point the rows of its cell's 4 vertices in the order of
+    :func:`cell_vertices` (``vertices_mm[index[p]] == cell_vertices(grid_cells(p))``). These are
+    the "sampling points" the grid-IDW compensation measures (Section 3.3, step 2).
+    """
+    g = _grid(grid_mm)
+    cells = grid_cells(points_mm, g)
+    corners = _corner_indices(cells).reshape(-1, 2)
+    # sort key (j, i): row-major with rows of constant y
+    uniq, inverse = np.unique(corners[:, ::-1], axis=0, return_inverse=True)
+    vertices = uniq[:, ::-1].astype(np.float64) * g
+    return vertices, inverse.reshape(-1, 4)

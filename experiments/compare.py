@@ -1,0 +1,344 @@
+"""``python -m experiments.compare``: compensation methods x scenarios x seeds x trajectories.
+
+Each cell (one method on one scenario, seed and trajectory) is pure and runs on a
+``concurrent.futures`` executor (local processes by default, Dask on request); finished cells are
+cached under ``<out>/.cache/`` so an interrupted run resumes where it stopped. The optimiser
+benchmark (:mod:`optimizers.benchmark`, centred and shifted test functions) runs alongside as a
+few more cached tasks. Outputs in ``--out`` (default ``results/``): ``results.csv`` (one row per
+cell), ``summary.json``, ``records.json`` (with the arrays), ``report.md`` and PNG plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import textwrap
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .cache import CellCache, hash_key, source_hash
+from .executor import (
+    EXECUTOR_KINDS,
+    CellError,
+    DaskMissingError,
+    default_workers,
+    make_executor,
+    run_cells,
+)
+
+DEFAULT_SCENARIO = "li2023"
+DEFAULT_OUT = "results"
+#: Trajectories of a cell when neither experiments.methods nor experiments.cells names them.
+FALLBACK_TRAJECTORIES = ("line", "circle")
+FALLBACK_QUICK_TRAJECTORIES = ("line",)
+
+
+def _methods_module():
+    from . import methods
+
+    return methods
+
+
+def _cells_module():
+    from . import cells
+
+    return cells
+
+
+def _lookup(name: str, default: Any) -> Any:
+    """``name`` from experiments.methods, else experiments.cells, else ``default``."""
+    for mod in (_methods_module, _cells_module):
+        try:
+            m = mod()
+        except ImportError:
+            continue
+        if hasattr(m, name):
+            return getattr(m, name)
+    return default
+
+
+# -------------------------------------------------------------------- optimiser benchmark
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkTask:
+    """One optimiser's share of the optimiser benchmark (a cell of its own, cached likewise)."""
+
+    config: Any  # optimizers.benchmark.BenchmarkConfig with a single optimiser
+
+    def to_dict(self) -> dict:
+        return {"kind": "optimizer_benchmark",
+                "config": {k: list(v) if isinstance(v, tuple) else v
+                           for k, v in dataclasses.asdict(self.config).items()}}
+
+    def key(self) -> str:
+        return hash_key(self.to_dict())
+
+
+def benchmark_tasks(quick: bool) -> list[BenchmarkTask]:
+    from optimizers import benchmark
+
+    cfg = benchmark.QUICK_CONFIG if quick else benchmark.DEFAULT_CONFIG
+    return [BenchmarkTask(dataclasses.replace(cfg, optimizers=(o,))) for o in cfg.optimizers]
+
+
+def merge_benchmark(tasks: Sequence[BenchmarkTask], results: Sequence[dict]) -> dict:
+    """``{"config", "records", "summary"}`` as :func:`optimizers.benchmark.run_config` returns."""
+    from optimizers import benchmark
+
+    records = [r for res in results for r in res["records"]]
+    cfg = tasks[0].to_dict()["config"] if tasks else {}
+    if tasks:
+        cfg["optimizers"] = [t.config.optimizers[0] for t in tasks]
+    summarize = getattr(benchmark, "summarize", None)
+    summary = summarize(records) if summarize is not None else {}
+    return {"config": cfg, "records": records, "summary": summary}
+
+
+def run_task(spec: Any) -> dict:
+    """The function every worker runs: a compensation cell or a benchmark task."""
+    if isinstance(spec, BenchmarkTask):
+        from optimizers import benchmark
+
+        return {"records": benchmark.run_config(spec.config)["records"]}
+    from .cells import run_cell
+
+    return run_cell(spec)
+
+
+# ----------------------------------------------------------------------------------- cells
+
+
+def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int],
+                trajectories: Sequence[str], quick: bool) -> list:
+    """The cell specs, ordered scenario > method > seed > trajectory.
+
+    ``experiments.cells.build_cells(methods=, scenarios=, seeds=, trajectories=, quick=)`` if the
+    lead's module has it (it knows the quick configuration of each method); otherwise
+    ``CellSpec(method, scenario, seed, trajectory[, quick])``.
+    """
+    cells = _cells_module()
+    make = getattr(cells, "build_cells", None)
+    if make is not None:
+        return list(make(methods=list(methods), scenarios=list(scenarios), seeds=list(seeds),
+                         trajectories=list(trajectories), quick=quick))
+    names = {f.name for f in dataclasses.fields(cells.CellSpec)}
+    extra = {"quick": quick} if "quick" in names else {}
+    return [cells.CellSpec(method=m, scenario=s, seed=int(seed), trajectory=t, **extra)
+            for s in scenarios for m in methods for seed in seeds for t in trajectories]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1,2,3"`` or ranges ``"0-9"`` (inclusive), or a mix: ``"0-4,7"``."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part[1:]:
+            lo, hi = part.split("-", 1) if not part.startswith("-") else (part, "")
+            a, b = int(lo), int(hi)
+            if b < a:
+                raise ValueError(f"seeds: empty range {part!r}")
+            out.extend(range(a, b + 1))
+        else:
+            out.append(int(part))
+    if not out:
+        raise ValueError("seeds: none given")
+    return list(dict.fromkeys(out))
+
+
+def _split(values: Sequence[str] | None) -> list[str]:
+    if not values:
+        return []
+    return [v.strip() for item in values for v in item.split(",") if v.strip()]
+
+
+def resolve_scenario(s: str) -> str:
+    """A TOML path becomes absolute (workers may run elsewhere); a name stays a name."""
+    p = Path(s)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ValueError(f"scenario: no such file {s!r}")
+        return str(p.resolve())
+    return s
+
+
+# ------------------------------------------------------------------------------------- CLI
+
+
+def _method_help_text() -> str:
+    try:
+        helps = _methods_module().METHOD_HELP
+    except (ImportError, AttributeError) as exc:  # pragma: no cover - during development
+        return f"(method descriptions unavailable: {exc})"
+    if isinstance(helps, str):
+        return helps
+    lines = []
+    for name, text in helps.items():
+        body = textwrap.fill(str(text), width=88, initial_indent="      ",
+                             subsequent_indent="      ")
+        lines.append(f"  {name}\n{body}")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    epilog = ("methods (comma-separated names for --methods; X+idwG puts method X under\n"
+              "the grid-IDW wrapper with a G mm grid):\n" + _method_help_text() + "\n\n"
+              + textwrap.fill(
+                  "executors: process (local processes, default), dask (a local Dask cluster), "
+                  "dask://HOST:PORT (an existing scheduler), serial (this process; debugging). "
+                  "Dask needs `pip install '.[dask]'`.", width=88))
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.compare", description=textwrap.fill(
+            "Compare compensation methods: methods x scenarios x seeds x trajectories; "
+            "writes results.csv, summary.json, report.md and plots to --out.", width=88),
+        epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true",
+                    help="small fixed configuration for CI (QUICK_METHODS x QUICK_SEEDS)")
+    ap.add_argument("--scenario", action="append", metavar="NAME|PATH",
+                    help=f"scenario name or TOML file (repeat or comma-separate for several; "
+                         f"default {DEFAULT_SCENARIO})")
+    ap.add_argument("--seeds", metavar="LIST", help="seeds, e.g. 1,2,3 or 0-9 (default: 0-9, "
+                                                    "--quick: the quick seeds)")
+    ap.add_argument("--methods", metavar="A,B", action="append",
+                    help="method names (see below; default: experiments.methods.DEFAULT_METHODS, "
+                         "--quick: QUICK_METHODS)")
+    ap.add_argument("--trajectories", metavar="A,B", action="append",
+                    help="trajectories of each cell (default: the configured ones)")
+    ap.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                    help=f"output directory (default {DEFAULT_OUT}/)")
+    ap.add_argument("--executor", default="process", metavar="KIND",
+                    help=f"one of {', '.join(EXECUTOR_KINDS)} (default process)")
+    ap.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="worker processes (default: the CPUs available)")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="recompute every cell and write no cache")
+    ap.add_argument("--cache-dir", metavar="DIR", help="cell cache (default DIR/.cache)")
+    ap.add_argument("--no-benchmark", action="store_true",
+                    help="skip the optimiser benchmark (optimizers.benchmark)")
+    ap.add_argument("--no-plots", action="store_true", help="write no PNG plots")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def resolve_config(args: argparse.Namespace) -> dict:
+    """The run configuration from the parsed arguments (defaults from experiments.methods)."""
+    quick = bool(args.quick)
+    if args.methods:
+        methods = _split(args.methods)
+    else:
+        methods = list(_lookup("QUICK_METHODS" if quick else "DEFAULT_METHODS", ()))
+    if not methods:
+        raise ValueError("methods: none given and no default list in experiments.methods")
+    parse = getattr(_methods_module(), "parse_method", None)
+    if parse is not None:
+        for m in methods:
+            parse(m)  # raises ValueError naming the valid ones
+    methods = list(dict.fromkeys(methods))
+    if args.seeds:
+        seeds = parse_seeds(args.seeds)
+    else:
+        seeds = list(_lookup("QUICK_SEEDS" if quick else "DEFAULT_SEEDS",
+                             (0, 1, 2) if quick else tuple(range(10))))
+    scenarios = [resolve_scenario(s) for s in _split(args.scenario)] or \
+        [_lookup("DEFAULT_SCENARIO", DEFAULT_SCENARIO)]
+    if args.trajectories:
+        trajectories = _split(args.trajectories)
+    else:
+        trajectories = list(_lookup(
+            "QUICK_TRAJECTORIES" if quick else "TRAJECTORIES",
+            FALLBACK_QUICK_TRAJECTORIES if quick else FALLBACK_TRAJECTORIES))
+    return {"quick": quick, "methods": methods, "scenarios": list(dict.fromkeys(scenarios)),
+            "seeds": seeds, "trajectories": list(dict.fromkeys(trajectories)),
+            "executor": args.executor, "workers": args.workers,
+            "benchmark": not args.no_benchmark}
+
+
+def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
+        progress: bool = True, plots: bool = True) -> dict:
+    """Run the configuration and write the outputs; returns the summary."""
+    from .report import write_all
+
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    specs = build_cells(config["methods"], config["scenarios"], config["seeds"],
+                        config["trajectories"], config["quick"])
+    tasks = benchmark_tasks(config["quick"]) if config.get("benchmark", True) else []
+    cache = CellCache(cache_dir or out_dir / ".cache") if use_cache else None
+    n_todo = len(specs) + len(tasks)
+    workers = config.get("workers") or min(default_workers(), max(1, n_todo))
+    n_cached = [0]
+
+    def on_record(spec, rec, cached):
+        n_cached[0] += bool(cached)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_todo, desc="cells", unit="cell", dynamic_ncols=True)
+    ex = None
+    try:
+        ex = make_executor(config["executor"], workers) if n_todo else None
+        results = run_cells(list(specs) + list(tasks), run_task, ex, cache,
+                            progress=bar.update if bar is not None else None,
+                            on_record=on_record)
+    finally:
+        if bar is not None:
+            bar.close()
+        if ex is not None:
+            ex.shutdown(wait=True, cancel_futures=True)
+    records = results[: len(specs)]
+    bench = merge_benchmark(tasks, results[len(specs):]) if tasks else None
+    cfg = dict(config, workers=workers, n_cells=len(specs), n_tasks=n_todo,
+               n_cached=n_cached[0], wall_s=round(time.perf_counter() - t0, 3),
+               source_hash=source_hash())
+    return write_all(records, out_dir, config=cfg, benchmark=bench, plots=plots)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        ap.error("--workers: expected >= 1")
+    try:
+        config = resolve_config(args)
+    except ValueError as exc:
+        ap.error(str(exc))
+    out = Path(args.out)
+    try:
+        summary = run(config, out, cache_dir=args.cache_dir, use_cache=not args.no_cache,
+                      progress=not args.no_progress, plots=not args.no_plots)
+    except DaskMissingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        if "executor" in str(exc):
+            ap.error(str(exc))
+        raise
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the finished cells are cached; rerun the same command to resume "
+              f"(cache: {args.cache_dir or out / '.cache'})", file=sys.stderr)
+        return 130
+    except CellError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    from .report import _fmt
+
+    lines = [f"wrote {out}/: results.csv, summary.json, report.md, plots"]
+    for m, s in summary["methods"].items():
+        a = s["atp_mm"]
+        red = s.get("reduction_pct")
+        lines.append(f"  {m:22s} AT_p {_fmt(a['median'], 4):>7s} mm "
+                     f"[{_fmt(a['q25'], 4)}, {_fmt(a['q75'], 4)}]"
+                     + ("" if red is None else f"  reduction {red:.1f} %"))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
