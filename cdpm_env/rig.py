@@ -33,10 +33,10 @@ import numpy as np
 
 from . import statics
 from .friction import PlayState, play_operator
-from .kinematics import inverse_kinematics
+from .kinematics import inverse_kinematics, jacobian, pseudo_inverse, solve_forward_kinematics
 from .scenario import RigTruth, Scenario, draw_truth, load_scenario
 
-FIDELITIES = ("quasi_static", "dynamic")
+FIDELITIES = ("kinematic", "quasi_static", "dynamic")
 DYNAMIC_MODES = ("settle", "run")
 
 
@@ -89,8 +89,12 @@ class Rig:
     scenario : a shipped name, a .toml path, a mapping or a :class:`Scenario`.
     truth_seed : int or SeedSequence choosing the hidden truth (and, by default, the noise).
     noise_seed : optional seed of the sensor noise generator.
-    fidelity : ``"quasi_static"`` (default, :func:`statics.solve_equilibrium`) or ``"dynamic"``
-        (pymunk, :class:`cdpm_env.dynamics.DynamicSimulator`).
+    fidelity : ``"quasi_static"`` (default, :func:`statics.solve_equilibrium`), ``"dynamic"``
+        (pymunk, :class:`cdpm_env.dynamics.DynamicSimulator`), or ``"kinematic"``: the rigid-cable
+        world of the paper's simulations (Eq. 13, F_r = f(a + da, l + dl)): the end-effector sits
+        at the least-squares forward kinematics of the true exit points for the intended
+        geometric lengths plus the zero-length errors; no stretch, no friction; the tensions
+        reported are the distribution closest to the pretension that balances gravity.
     on_fault : ``"report"`` (default) or ``"raise"`` (see the module docstring).
     control_period_s : dynamic fidelity: each command is ramped in over this time.
     dynamic_mode : dynamic fidelity: ``"settle"`` (default; after the ramp, hold the command until
@@ -215,7 +219,11 @@ class Rig:
         Every row counts as one measurement when ``measure`` is True."""
         c = self._validate(commands_mm)
         n = c.shape[0]
-        if self._sim is None:
+        if self.fidelity == "kinematic":
+            P, T, slack, conv, l0 = self._kinematic(c)
+            new_state = self._play
+            what = "forward kinematics did not converge"
+        elif self._sim is None:
             delta, new_state = play_operator(c, self._half_width, self._play)
             eq = self._equilibrium(c, delta)
             P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
@@ -249,6 +257,19 @@ class Rig:
         else:
             measured = np.full((n, 2), np.nan)
         return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages))
+
+    def _kinematic(self, c: np.ndarray):
+        t = self.truth
+        lengths = self.mechanism.geometric_from_command(c) + t.zero_length_mm
+        fk = solve_forward_kinematics(t.anchors_mm, lengths)
+        P = fk.position_mm
+        u = jacobian(t.anchors_mm, P)  # (n, m, 2)
+        A = np.transpose(u, (0, 2, 1))  # (n, 2, m): sum_i T_i u_i = A T
+        T0 = np.full(c.shape, self.mechanism.pretension_N)
+        imbalance = np.einsum("nim,nm->ni", A, T0) + t.weight_N
+        # minimum-norm change of the pretension that balances gravity: dT = -A^+ imbalance
+        T = T0 - np.einsum("nim,ni->nm", pseudo_inverse(u), imbalance)
+        return P, T, T <= 0.0, fk.converged, lengths
 
     def _run_dynamic(self, c: np.ndarray):
         sim = self._sim

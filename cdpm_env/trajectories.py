@@ -30,6 +30,11 @@ CIRCLE_STEP_S = 0.05
 NAMES = ("line", "circle", "static")
 
 
+LI2023_ANCHORS_MM = np.array(
+    [[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]]
+)
+
+
 def circle_times_s() -> np.ndarray:
     """The 51 sample times of the circle, 0 to 2.5 s in steps of 0.05 s (Section 3.2.2)."""
     n = round(CIRCLE_DURATION_S / CIRCLE_STEP_S) + 1
@@ -81,6 +86,32 @@ def static_points(
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     half = 0.5 * side_mm
     return rng.uniform(-half, half, size=(n, 2))
+
+
+def workspace_points(
+    n: int = 50,
+    seed: int | np.random.Generator = 0,
+    anchors_mm: np.ndarray | None = None,
+    fraction: float = 0.7,
+) -> np.ndarray:
+    """``n`` points uniform in the workspace: the anchors' bounding box shrunk to ``fraction`` of
+    its size about its centre, ``(n, 2)`` mm (default anchors: the li2023 frame, 1500 x 2100 mm).
+
+    These are the paper's "fifty static position points in the workspace" (Section 4.3), which
+    reach out towards the frame, where the error field is largest, unlike the 520 mm test square.
+    """
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not (0 < fraction <= 1):
+        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+    if anchors_mm is None:
+        anchors_mm = LI2023_ANCHORS_MM
+    a = np.asarray(anchors_mm, dtype=np.float64)
+    lo, hi = a.min(axis=0), a.max(axis=0)
+    centre, half = (lo + hi) / 2, fraction * (hi - lo) / 2
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    return centre + rng.uniform(-1.0, 1.0, size=(n, 2)) * half
 
 
 def named(name: str, **kwargs) -> np.ndarray:

@@ -9,11 +9,11 @@ the home pose, measured by the rig's vision sensor, and ISO 9283 AT_p on the bar
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -23,19 +23,12 @@ from cdpm_env.scenario import load_scenario
 from cdpm_env.wrappers import GeometricCompensation, GridIDWCompensation
 from experiments.methods import parse_method
 
-_SOURCE_DIRS = ("cdpm_env", "optimizers", "experiments")
-
 
 def source_hash() -> str:
     """sha256 over the project's Python sources and shipped scenarios (so code changes miss the cache)."""
-    root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for d in _SOURCE_DIRS:
-        for p in sorted((root / d).rglob("*")):
-            if p.suffix in (".py", ".toml") and "__pycache__" not in p.parts:
-                h.update(str(p.relative_to(root)).encode())
-                h.update(p.read_bytes())
-    return h.hexdigest()
+    from experiments.cache import source_hash as cached_source_hash
+
+    return cached_source_hash()
 
 
 @dataclass(frozen=True)
@@ -53,6 +46,7 @@ class CellSpec:
     fidelity: str = "quasi_static"
     shift_fraction: float = 0.0  # > 0: per-point problems in shifted coordinates
     best_points: int = 40  # planned poses for the 'best' pipeline
+    rcond: float | None = None  # identification threshold (None: the library default)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -62,9 +56,11 @@ class CellSpec:
         spec = self.to_dict()
         spec["scenario_content"] = _scenario_fingerprint(self.scenario)
         spec["code"] = code_hash if code_hash is not None else source_hash()
+        # (source_hash is memoised per process by experiments.cache)
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
 
+@functools.lru_cache(maxsize=64)
 def _scenario_fingerprint(scenario: str) -> str:
     sc = load_scenario(scenario)
     return json.dumps(
@@ -89,6 +85,7 @@ def build_env(spec: CellSpec):
             budget=spec.budget,
             optimizer_seed=spec.seed,
             shift_fraction=spec.shift_fraction,
+            identify_kwargs={} if spec.rcond is None else {"rcond": spec.rcond},
         )
     elif method.base == "best":
         from cdpm_env.best import ElastostaticCompensation
@@ -120,6 +117,33 @@ def _first_layer_history(layered) -> list[float] | None:
     return None
 
 
+def evaluate(env, layered, n_runs: int, policy=None) -> tuple[np.ndarray, np.ndarray]:
+    """The scoring protocol: ``n_runs`` runs of the trajectory from the home pose.
+
+    Returns measured and true positions, both ``(n_runs, n, 2)``. A compensator's runs execute its
+    commands for all targets in order in one rig call (the same commands, order and noise stream
+    as stepping the env with zero actions); a learning agent's runs step the env with its policy.
+    """
+    rig, targets = env.rig, env.targets_mm
+    n = targets.shape[0]
+    measured = np.empty((n_runs, n, 2))
+    true = np.empty((n_runs, n, 2))
+    if policy is None:
+        commands = env.nominal_commands_mm + env.feedforward_mm
+        for r in range(n_runs):
+            rig.reset()
+            res = rig.execute(commands)
+            measured[r], true[r] = res.measured_mm, res.position_mm
+        return measured, true
+    for r in range(n_runs):
+        obs, _ = layered.reset()
+        for k in range(n):
+            obs, _, _, _, info = layered.step(policy.act(obs))
+            measured[r, k] = info["measured_mm"]
+            true[r, k] = info["position_mm"]
+    return measured, true
+
+
 def run_cell(spec: CellSpec) -> dict:
     """Run one cell; returns the record of ``docs/compare_contract.md``."""
     method = parse_method(spec.method)
@@ -141,16 +165,7 @@ def run_cell(spec: CellSpec) -> dict:
         evaluations = _evaluations(layered)
     wall_s = time.perf_counter() - t0
 
-    n, m = env.targets_mm.shape[0], env.mechanism.m
-    measured = np.empty((spec.n_runs, n, 2))
-    true = np.empty((spec.n_runs, n, 2))
-    for r in range(spec.n_runs):
-        obs, _ = layered.reset()
-        for k in range(n):
-            action = np.zeros(m, np.float32) if policy is None else policy.act(obs)
-            obs, _, terminated, _, info = layered.step(action)
-            measured[r, k] = info["measured_mm"]
-            true[r, k] = info["position_mm"]
+    measured, true = evaluate(env, layered, spec.n_runs, policy)
     targets = env.targets_mm
     bary = measured.mean(axis=0)
     errors = bary - targets
@@ -174,3 +189,44 @@ def run_cell(spec: CellSpec) -> dict:
     if history is not None:
         record["history"] = history
     return record
+
+
+PAPER_BUDGET = 18030  # ISSA's paper settings: population 30, 500 iterations (30 + 500 x 36 evaluations)
+
+
+def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
+    """The extra cells of the paper-reproduction section (``experiments.paper``).
+
+    Section 3.2.2: the circle on a rig with geometric errors only in the paper's rigid-cable
+    world (``geometric_only``, kinematic fidelity, noise-free identification keeping every
+    direction), ISSA vs SSA with the paper's settings. Section 4.3: 50 static points in the
+    workspace before and after ISSA. (Section 4.4 uses the main grid's ``issa+idw*`` line cells.)
+    """
+    budget = 1000 if quick else PAPER_BUDGET
+    circle_seeds = list(seeds)[: 2 if quick else 5]
+    n_runs = 3 if quick else 10
+    cells = [
+        CellSpec(method=m, scenario="geometric_only", seed=s, trajectory="circle",
+                 fidelity="kinematic", rcond=0.0, budget=budget, n_runs=1)
+        for m in ("none", "issa", "ssa") for s in circle_seeds
+    ]
+    cells += [
+        CellSpec(method=m, scenario=scenario, seed=s, trajectory="workspace",
+                 budget=1000 if quick else 3000, n_runs=n_runs)
+        for m in ("none", "issa") for s in seeds
+    ]
+    return cells
+
+
+def build_cells(methods, scenarios, seeds, trajectories, quick: bool) -> list[CellSpec]:
+    """The cells of a comparison: methods x scenarios x seeds x trajectories, then the paper's.
+
+    Quick: 1000 evaluations per target and 5 evaluation runs; full: 3000 and 10 (ISO 9283).
+    """
+    budget, n_runs = (1000, 5) if quick else (3000, 10)
+    main = [
+        CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, budget=budget, n_runs=n_runs)
+        for sc in scenarios for m in methods for s in seeds for t in trajectories
+    ]
+    extra = [c for c in paper_cells(scenarios[0], [int(s) for s in seeds], quick) if c not in main]
+    return main + extra

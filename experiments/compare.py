@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import sys
 import textwrap
 import time
@@ -263,11 +264,14 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
     """Run the configuration and write the outputs; returns the summary."""
     from .report import write_all
 
+    # the task function and class by their importable name, not as __main__.* (python -m):
+    # workers (spawned processes, remote Dask workers) import them from experiments.compare
+    this = importlib.import_module("experiments.compare")
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
     specs = build_cells(config["methods"], config["scenarios"], config["seeds"],
                         config["trajectories"], config["quick"])
-    tasks = benchmark_tasks(config["quick"]) if config.get("benchmark", True) else []
+    tasks = this.benchmark_tasks(config["quick"]) if config.get("benchmark", True) else []
     cache = CellCache(cache_dir or out_dir / ".cache") if use_cache else None
     n_todo = len(specs) + len(tasks)
     workers = config.get("workers") or min(default_workers(), max(1, n_todo))
@@ -284,7 +288,7 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
     ex = None
     try:
         ex = make_executor(config["executor"], workers) if n_todo else None
-        results = run_cells(list(specs) + list(tasks), run_task, ex, cache,
+        results = run_cells(list(specs) + list(tasks), this.run_task, ex, cache,
                             progress=bar.update if bar is not None else None,
                             on_record=on_record)
     finally:

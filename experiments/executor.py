@@ -21,6 +21,7 @@ import concurrent.futures as cf
 import contextlib
 import multiprocessing
 import os
+import signal
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
@@ -80,6 +81,17 @@ def _init_worker() -> None:
             torch.set_num_threads(1)
 
 
+def _init_process_worker() -> None:
+    """Pool worker initialiser: as :func:`_init_worker`, and Ctrl-C is left to the parent.
+
+    The parent cancels the pending cells and waits for the running ones; workers that died on
+    SIGINT would break the pool and print a traceback each.
+    """
+    _init_worker()
+    with contextlib.suppress(ValueError, OSError):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class SpawnProcessExecutor(cf.ProcessPoolExecutor):
     """A ProcessPoolExecutor on the spawn context whose workers start single-threaded.
 
@@ -91,7 +103,7 @@ class SpawnProcessExecutor(cf.ProcessPoolExecutor):
     def __init__(self, max_workers: int | None = None):
         super().__init__(max_workers=max_workers or default_workers(),
                          mp_context=multiprocessing.get_context("spawn"),
-                         initializer=_init_worker)
+                         initializer=_init_process_worker)
 
     def submit(self, fn, /, *args, **kwargs):
         with _single_thread_environ():

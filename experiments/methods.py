@@ -57,8 +57,11 @@ DEFAULT_METHODS = (
     "issa+idw10",
     "best",
 )
-QUICK_METHODS = ("none", "geometric", "issa", "ssa", "issa+idw40", "issa+idw10", "best")
+QUICK_METHODS = ("none", "geometric", "issa", "ssa", "issa+idw40", "issa+idw20", "issa+idw10")
 DEFAULT_SEEDS = tuple(range(10))
+DEFAULT_SCENARIO = "li2023"
+TRAJECTORIES = ("line", "circle")
+QUICK_TRAJECTORIES = ("line",)
 QUICK_SEEDS = (0, 1, 2)
 
 _NAME = re.compile(r"^(?P<base>[a-z0-9]+)(\+idw(?P<grid>\d+(\.\d+)?))?$")

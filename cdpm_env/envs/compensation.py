@@ -30,10 +30,14 @@ OBS_ERROR_BOUND = 100.0
 
 
 def resolve_trajectory(trajectory: Any, static_seed: int = 0) -> np.ndarray:
-    """Targets ``(n, 2)`` mm for ``"line"`` (ISO 9283 P2P3), ``"circle"``, ``"static"`` or an array."""
+    """Targets ``(n, 2)`` mm: ``"line"`` (ISO 9283 P2P3), ``"circle"`` (Section 3.2.2),
+    ``"static"`` (50 seeded points in the 520 mm test square), ``"workspace"`` (50 seeded points in
+    the workspace, as the paper's Section 4.3) or an ``(n, 2)`` array."""
     if isinstance(trajectory, str):
         if trajectory == "static":
             return trajectories.static_points(50, seed=static_seed)
+        if trajectory == "workspace":
+            return trajectories.workspace_points(50, seed=static_seed)
         return trajectories.named(trajectory)
     pts = np.array(trajectory, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
@@ -153,9 +157,11 @@ class CompensationEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if self._k >= len(self.targets_mm):
             raise RuntimeError("the episode is over (all targets visited): call reset()")
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != self.action_space.shape:
+        # check the shape before any reshape: a (2, 2) or (1, 4) action must not be silently
+        # flattened into m cable corrections
+        if np.shape(action) != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {np.shape(action)}")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action has non-finite entries at {np.flatnonzero(~np.isfinite(a)).tolist()}")
         clipped = bool(np.any(np.abs(a) > 1.0))
