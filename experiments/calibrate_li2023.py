@@ -13,7 +13,7 @@ figures are the medians over the seeds of:
 - Section 4.3-4.4, the ISO 9283 line P2P3: AT_p before (5.949 mm), after ISSA (2.625 mm), after
   grid-IDW (1.791 / 1.569 / 1.548 mm).
 
-Free parameters: the exit-point and zero-length error sigmas (they set the uncompensated error),
+Free parameters (``--free``; default): the exit-point and zero-length error sigmas (they set the uncompensated error),
 the nominal cable stiffness EA (it sets the elastic error the rigid model cannot absorb) and the
 pulley friction (it sets the direction-dependent error no direction-blind method can remove). The
 sensor noise is the paper's (sigma 0.16 mm per axis: mean radial error 0.2 mm, Section 4.1) and is
@@ -58,20 +58,31 @@ FIGURES = (
     ("atp_idw20", "geometric+idw20", "line", "atp_mm"),
     ("atp_idw10", "geometric+idw10", "line", "atp_mm"),
 )
-PARAMETERS = (
-    ("truth", "anchor_sigma_mm"),
-    ("truth", "zero_length_sigma_mm"),
-    ("mechanism", "cable_EA_N"),
-    ("truth", "friction_N"),
-)
+#: Figures the shipped li2023 reproduces within +-25 % (median over 10 seeds), and the two it
+#: cannot, with the side they fall on (why: docs/calibration.md). tests/test_compare.py holds
+#: the shipped scenario to this.
+MATCHED = ("static_mean_none", "static_max_none", "static_max_issa", "atp_none", "atp_issa",
+           "atp_idw20", "atp_idw10")
+UNMATCHED = {"static_mean_issa": "below", "atp_idw40": "above"}
+
+ALL_PARAMETERS = {
+    "anchor_sigma_mm": "truth",
+    "zero_length_sigma_mm": "truth",
+    "cable_EA_N": "mechanism",
+    "friction_N": "truth",
+    "EA_rel_sigma": "truth",
+    "pulley_radius_mm": "truth",
+}
+DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N", "EA_rel_sigma")
+X0 = {"anchor_sigma_mm": 4.0, "zero_length_sigma_mm": 4.0, "cable_EA_N": 4000.0, "friction_N": 4.0,
+      "EA_rel_sigma": 0.1, "pulley_radius_mm": 15.0}
 
 
 def scenario_with(values: dict, name: str = "li2023"):
     """``li2023`` with the calibrated parameters replaced by ``values`` (keyed by parameter name)."""
     tables: dict = {"truth": {}, "mechanism": {}}
-    for table, key in PARAMETERS:
-        if key in values:
-            tables[table][key] = float(values[key])
+    for key, value in values.items():
+        tables[ALL_PARAMETERS[key]][key] = float(value)
     return load_scenario("li2023").with_changes(name=name, **tables)
 
 
@@ -98,8 +109,8 @@ def loss(figs: dict) -> float:
     return float(sum(np.log(figs[k] / PAPER[k]) ** 2 for k in PAPER))
 
 
-def calibrate(seeds, n_runs: int, maxfev: int, x0: dict) -> dict:
-    names = [k for _, k in PARAMETERS]
+def calibrate(seeds, n_runs: int, maxfev: int, x0: dict, free=DEFAULT_FREE) -> dict:
+    names = list(free)
     history = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -147,9 +158,14 @@ def main(argv=None) -> int:
     ap.add_argument("--n-runs", type=int, default=10)
     ap.add_argument("--maxfev", type=int, default=120)
     ap.add_argument("--out", default="docs/calibration.json")
+    ap.add_argument("--free", default=",".join(DEFAULT_FREE),
+                    help=f"parameters to fit, from {sorted(ALL_PARAMETERS)}")
     args = ap.parse_args(argv)
-    x0 = {"anchor_sigma_mm": 4.0, "zero_length_sigma_mm": 4.0, "cable_EA_N": 4000.0, "friction_N": 4.0}
-    result = calibrate(range(args.seeds), args.n_runs, args.maxfev, x0)
+    free = tuple(p.strip() for p in args.free.split(",") if p.strip())
+    unknown = sorted(set(free) - set(ALL_PARAMETERS))
+    if unknown:
+        ap.error(f"unknown parameter(s) {unknown}")
+    result = calibrate(range(args.seeds), args.n_runs, args.maxfev, X0, free)
     atomic_write(args.out, json.dumps(result, indent=1))
     print(json.dumps({k: result[k] for k in ("parameters", "figures", "ratio", "loss")}, indent=1))
     return 0

@@ -333,9 +333,10 @@ def test_with_scenario_truth():
     P = np.column_stack([rng.uniform(-400, 400, 10), rng.uniform(-600, 600, 10)])
     res = sim.settle(nominal_commands(P), tol_mm=1e-4)
     assert res.settled.all()
-    assert res.settle_time_s.max() < 0.6  # the shipped damping 0.02 N s/mm
+    assert res.settle_time_s.max() < 0.6  # the shipped damping
     statics = pytest.importorskip("cdpm_env.statics")
-    eq = statics.solve_equilibrium(truth.anchors_mm, res.free_length_mm, truth.EA_N, truth.weight_N)
+    eq = statics.solve_equilibrium(truth.anchors_mm, res.free_length_mm, truth.EA_N, truth.weight_N,
+                                   truth.pulley_radius_mm)
     assert np.hypot(*(res.position_mm - eq.position_mm).T).max() < 0.01
 
 

@@ -34,11 +34,21 @@ def test_shipped_scenarios_all_load():
         assert set(raw["truth"]) == set(TRUTH_KEYS)
 
 
-def test_li2023_first_guess_values():
+def test_li2023_is_the_documented_calibration():
+    """The shipped li2023 is docs/calibration.json's fit, rounded (friction re-expressed for a
+    1500 mm drive segment: only the play half-width F * L_d / EA enters the physics)."""
+    import json
+    from pathlib import Path
+
+    fit = json.loads((Path(__file__).parent.parent / "docs" / "calibration.json").read_text())
+    p = fit["parameters"]
     s = load_scenario("li2023")
     t, m = s.truth, s.mechanism
-    assert (t.anchor_sigma_mm, t.zero_length_sigma_mm, t.EA_rel_sigma) == (3.0, 3.0, 0.0)
-    assert (t.friction_N, t.pulley_radius_mm, t.drive_segment_mm) == (2.0, 0.0, 600.0)
+    assert t.anchor_sigma_mm == pytest.approx(p["anchor_sigma_mm"], rel=0.01)
+    assert t.zero_length_sigma_mm == pytest.approx(p["zero_length_sigma_mm"], rel=0.01)
+    assert t.EA_rel_sigma == pytest.approx(p["EA_rel_sigma"], rel=0.03)
+    assert t.pulley_radius_mm == pytest.approx(p["pulley_radius_mm"], rel=0.01)
+    assert t.friction_N * t.drive_segment_mm == pytest.approx(p["friction_N"] * 1000.0, rel=0.01)
     assert s.sensor.noise_sigma_mm == 0.16
     assert m.cable_EA_N == 5000.0 and m.mass_kg == 0.3 and m.pretension_N == 20.0
     np.testing.assert_array_equal(
@@ -66,7 +76,7 @@ def test_load_from_mapping_path_scenario_and_toml_round_trip(tmp_path):
     assert load_scenario(str(p)) == s
     changed = s.with_changes(truth={"friction_N": 1.0}, name="x")
     assert changed.truth.friction_N == 1.0 and changed.name == "x"
-    assert changed.truth.anchor_sigma_mm == 3.0
+    assert changed.truth.anchor_sigma_mm == s.truth.anchor_sigma_mm
 
 
 @pytest.mark.parametrize(
@@ -121,7 +131,9 @@ def test_unknown_key_in_a_file_raises_with_the_path(tmp_path):
 
 
 def test_draw_truth_documented_order_and_reproducible():
-    s = load_scenario("li2023").with_changes(truth={"EA_rel_sigma": 0.1})
+    s = load_scenario("li2023").with_changes(truth={
+        "EA_rel_sigma": 0.1, "anchor_sigma_mm": 3.0, "zero_length_sigma_mm": 3.0,
+        "friction_N": 2.0, "drive_segment_mm": 600.0})
     t1 = draw_truth(s, np.random.default_rng(7))
     t2 = draw_truth(s, np.random.default_rng(7))
     assert isinstance(t1, RigTruth) and t1 == t2

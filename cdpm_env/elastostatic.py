@@ -1,0 +1,737 @@
+"""The elastostatic model: the rig's own physics as an identifiable, invertible model.
+
+Where the rigid model of :mod:`cdpm_env.identification` (the paper's Eq. 13) stops, this model
+has exactly the physics of the simulated rig (``docs/physics.md``):
+
+* tension-only elastic cables ``T_i = EA_i / l0_i * max(0, lambda_i(P) - l0_i)``;
+* free lengths ``l0_i = c_i + dl_i + delta_i`` with the zero-length errors dl_i and the pulley
+  friction shift delta_i of the play operator
+  ``delta_i[k] = clip(delta_i[k-1] - (c_i[k] - c_i[k-1]), -b_i, b_i)``
+  (:func:`cdpm_env.friction.play_operator`, run from the home state delta = 0);
+* gravity on the end-effector of the known mass; the equilibrium of
+  :func:`cdpm_env.statics.solve_equilibrium`;
+* an optional pulley radius (a fixed, known design value; the exit points are then the tangent
+  points at the home pose, :mod:`cdpm_env.cables`).
+
+Parameters: exit points ``anchors_mm (m, 2)``, zero-length errors ``zero_length_mm (m,)``,
+stiffness ``EA_N (m,)``, friction play half-widths ``friction_half_width_mm (m,)`` (b_i). The full
+parameter vector (``theta``) is ordered ``[a_1x, a_1y, ..., a_mx, a_my, dl_1..dl_m, EA_1..EA_m,
+b_1..b_m]`` (5m values).
+
+Forward: :meth:`ElastostaticModel.predict` (commands in execution order -> positions).
+Inverse: :meth:`ElastostaticModel.commands_for` (targets in execution order -> commands), the
+direction-aware inverse:
+
+1. for each target P choose the tension distribution closest to the pretension that balances
+   gravity, ``T = T_pre - A^+ (A T_pre + w)``, ``A = [u_1 .. u_m]`` (2 x m). If a tension falls
+   below ``min_tension_N`` (5 N by default) the distribution is replaced by the one closest to
+   T_pre (least squares) among those that balance gravity with every ``T_i >= min_tension_N``
+   (an exact active-set solve over the (m - 2)-dimensional null space of A). If no such
+   distribution exists (a target outside the wrench-feasible workspace for that minimum),
+   ``ValueError`` names the target row;
+2. free lengths ``l0 = lambda / (1 + T / EA)`` (then T is exactly the cable law's tension at P, and
+   because the potential is strictly convex P is the unique equilibrium);
+3. the play operator is inverted exactly and sequentially: with ``s_k = l0_k - dl`` the needed
+   effective length ``c + delta`` and ``q = c[k-1] + delta[k-1]``, the command is ``s_k + b`` if
+   ``s_k > q`` (paying out: friction holds back b), ``s_k - b`` if ``s_k < q``, and the previous
+   command if they are equal.
+
+Identification: :func:`identify_elastostatic`, regularised nonlinear least squares
+(``scipy.optimize.least_squares``) of the measured positions, with residuals
+``[(measured - predicted) / sigma, (x - x_prior) / prior_sigma]``, analytic Jacobians (implicit
+function theorem at the equilibrium: ``dP/dtheta = H^-1 dF/dtheta``), the covariance
+``(J^T J)^-1`` of the whitened problem and an identifiability report.
+
+Default prior (:class:`ElastostaticPrior`), documented in ``docs/beyond_paper.md``: exit points
+nominal +- 5 mm per coordinate, zero-length errors 0 +- 5 mm (a few mm, somewhat wider than the
+li2023 truth's 3 mm so as not to bias), EA nominal +- 20 %, b ~ N(0.3 mm, 0.5 mm) truncated at 0
+(the li2023 truth has b = 2 N * 600 mm / 5000 N = 0.24 mm).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .cables import PulleyLayout, cable_geometry
+from .friction import PlayState, play_operator
+from .kinematics import inverse_kinematics
+from .mechanism import GRAVITY_M_S2, Mechanism
+from .statics import solve_equilibrium
+
+GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common")
+DEFAULT_FIT = ("anchors", "zero_length", "EA", "friction")
+DEFAULT_MIN_TENSION_N = 5.0
+WEAK_THRESHOLD = 1.0
+# starts of the identification in log-compliance ln(EA_nom / EA): EA x 1, x 0.7, x 1.4, x 0.5
+STIFFNESS_STARTS = (0.0, float(np.log(1 / 0.7)), float(np.log(1 / 1.4)), float(np.log(2.0)))  # singular value (noise sigmas per prior sigma) below which data < prior
+
+
+# --------------------------------------------------------------------------------------------
+# the model
+# --------------------------------------------------------------------------------------------
+def home_command(mechanism: Mechanism) -> np.ndarray:
+    """The nominal pretension command of the home pose (0, 0), (m,) (== ``Rig.home_command_mm``)."""
+    return mechanism.command_from_geometric(
+        inverse_kinematics(mechanism.anchors_mm, np.zeros((1, 2)))
+    )[0]
+
+
+def home_state(mechanism: Mechanism) -> PlayState:
+    """The friction state after ``Rig.reset()``: delta = 0 at the home command."""
+    return PlayState.at(home_command(mechanism))
+
+
+def _play_with_derivative(c: np.ndarray, b: np.ndarray, state: PlayState):
+    """The play operator (exactly :func:`play_operator`) and d delta / d b (n, m).
+
+    The start state is taken as independent of b (true for the home state, delta = 0)."""
+    delta, end = play_operator(c, b, state)
+    n, m = c.shape
+    D = np.empty((n, m))
+    g = state.last_command_mm + state.delta_mm
+    d = np.zeros(m)
+    lo = c - b
+    hi = c + b
+    for k in range(n):
+        below = g < lo[k]
+        above = g > hi[k]
+        d = np.where(below, -1.0, np.where(above, 1.0, d))
+        g = np.minimum(np.maximum(g, lo[k]), hi[k])
+        D[k] = d
+    return delta, D, end
+
+
+@dataclass(frozen=True, eq=False)
+class ElastostaticModel:
+    """The rig's physics with explicit parameters (see the module docstring).
+
+    Attributes
+    ----------
+    mechanism : the nominal :class:`Mechanism` (mass, pretension, home command).
+    anchors_mm : (m, 2) exit points (home tangent points if ``pulley_radius_mm`` > 0).
+    zero_length_mm : (m,) zero-length errors dl_i (l0 = c + dl + delta).
+    EA_N : (m,) cable stiffness.
+    friction_half_width_mm : (m,) play half width b_i >= 0.
+    pulley_radius_mm : fixed, known pulley radius.
+    """
+
+    mechanism: Mechanism
+    anchors_mm: np.ndarray
+    zero_length_mm: np.ndarray
+    EA_N: np.ndarray
+    friction_half_width_mm: np.ndarray
+    pulley_radius_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        m = self.mechanism.m
+        shapes = {
+            "anchors_mm": (m, 2),
+            "zero_length_mm": (m,),
+            "EA_N": (m,),
+            "friction_half_width_mm": (m,),
+        }
+        for k, shape in shapes.items():
+            a = np.array(np.broadcast_to(np.asarray(getattr(self, k), dtype=np.float64), shape))
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{k} must be finite")
+            a.setflags(write=False)
+            object.__setattr__(self, k, a)
+        if np.any(self.EA_N <= 0):
+            raise ValueError("EA_N must be > 0")
+        if np.any(self.friction_half_width_mm < 0):
+            raise ValueError("friction_half_width_mm must be >= 0")
+        r = float(self.pulley_radius_mm)
+        if not np.isfinite(r) or r < 0:
+            raise ValueError(f"pulley_radius_mm must be finite and >= 0, got {r}")
+        object.__setattr__(self, "pulley_radius_mm", r)
+
+    # -- construction --------------------------------------------------------------------------
+    @classmethod
+    def nominal(
+        cls, mechanism: Mechanism, pulley_radius_mm: float = 0.0, friction_half_width_mm=0.0
+    ) -> ElastostaticModel:
+        """The design values: nominal exit points, dl = 0, nominal EA, the given b."""
+        m = mechanism.m
+        return cls(
+            mechanism,
+            mechanism.anchors_mm,
+            np.zeros(m),
+            np.full(m, mechanism.cable_EA_N),
+            np.broadcast_to(np.asarray(friction_half_width_mm, dtype=np.float64), (m,)),
+            pulley_radius_mm,
+        )
+
+    @classmethod
+    def from_truth(cls, mechanism: Mechanism, truth) -> ElastostaticModel:
+        """The model with a rig's hidden truth (for tests and diagnostics)."""
+        return cls(
+            mechanism,
+            truth.anchors_mm,
+            truth.zero_length_mm,
+            truth.EA_N,
+            truth.friction_half_width_mm,
+            truth.pulley_radius_mm,
+        )
+
+    @property
+    def m(self) -> int:
+        return self.mechanism.m
+
+    @property
+    def weight_N(self) -> np.ndarray:
+        return np.array([0.0, -self.mechanism.mass_kg * GRAVITY_M_S2])
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The full parameter vector (5m,) (order: module docstring)."""
+        return np.concatenate(
+            [self.anchors_mm.ravel(), self.zero_length_mm, self.EA_N, self.friction_half_width_mm]
+        )
+
+    def with_theta(self, theta: np.ndarray) -> ElastostaticModel:
+        m = self.m
+        th = np.asarray(theta, dtype=np.float64).reshape(5 * m)
+        return ElastostaticModel(
+            self.mechanism,
+            th[: 2 * m].reshape(m, 2),
+            th[2 * m : 3 * m],
+            th[3 * m : 4 * m],
+            th[4 * m :],
+            self.pulley_radius_mm,
+        )
+
+    def home_state(self) -> PlayState:
+        return home_state(self.mechanism)
+
+    def _commands(self, commands) -> np.ndarray:
+        c = np.asarray(commands, dtype=np.float64)
+        if c.ndim == 1:
+            c = c[None, :]
+        if c.ndim != 2 or c.shape[1] != self.m:
+            raise ValueError(f"commands must have shape (n, {self.m}), got {c.shape}")
+        if not np.all(np.isfinite(c)):
+            row = int(np.argwhere(~np.isfinite(c))[0, 0])
+            raise ValueError(f"commands row {row} is not finite")
+        return c
+
+    # -- forward --------------------------------------------------------------------------------
+    def free_lengths(self, commands, start_state: PlayState | None = None):
+        """``l0 = c + dl + delta`` (n, m), d delta / d b (n, m) and the end state."""
+        c = self._commands(commands)
+        state = self.home_state() if start_state is None else start_state
+        delta, D, end = _play_with_derivative(c, self.friction_half_width_mm, state)
+        return c + self.zero_length_mm + delta, D, end
+
+    def equilibrium(self, commands, start_state: PlayState | None = None, P0=None):
+        """The :class:`cdpm_env.statics.Equilibrium` of each command, in execution order."""
+        l0, _, _ = self.free_lengths(commands, start_state)
+        return solve_equilibrium(
+            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, P0=P0
+        )
+
+    def predict(self, commands, start_state: PlayState | None = None) -> np.ndarray:
+        """Positions (n, 2) the rig with these parameters reaches for ``commands`` (n, m) executed
+        in order from ``start_state`` (default: the home state, as after ``Rig.reset()``)."""
+        return self.equilibrium(commands, start_state).position_mm
+
+    def sensitivity(self, commands, start_state: PlayState | None = None):
+        """Positions (n, 2) and their Jacobian dP/dtheta (n, 2, 5m) w.r.t. the full parameters.
+
+        At the equilibrium F(P, theta) = sum T_i u_i + w = 0, so dP/dtheta = H^-1 dF/dtheta with
+        H the potential's Hessian (:mod:`cdpm_env.statics`); dF/dl0_i = -EA_i lambda_i / l0_i^2 u_i,
+        dF/dEA_i = T_i / EA_i u_i, dF/da_i = H_i (radius 0; central differences otherwise) and
+        dl0_i/db_i = d delta_i / d b_i from the play operator."""
+        l0, D, _ = self.free_lengths(commands, start_state)
+        return self.sensitivity_at(l0, D)
+
+    def sensitivity_at(self, l0: np.ndarray, D: np.ndarray):
+        """:meth:`sensitivity` for given free lengths l0 (n, m) and d l0 / d b = D (n, m)."""
+        eq = solve_equilibrium(
+            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm
+        )
+        P = eq.position_mm
+        lay = PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm)
+        lam, u, t = cable_geometry(lay, P)
+        n, m = l0.shape
+        taut = (~eq.slack).astype(np.float64)
+        T = eq.tensions_N
+        EA = self.EA_N
+        uu = u[..., :, None] * u[..., None, :]
+        eye = np.eye(2)
+        Hi = (EA / l0)[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+        Hi *= taut[..., None, None]
+        H = Hi.sum(axis=1)
+        dF_dl0 = -(EA * lam / l0**2 * taut)[..., None] * u  # (n, m, 2)
+        G = np.zeros((n, 2, 5 * m))
+        if self.pulley_radius_mm == 0.0:
+            for i in range(m):
+                G[:, :, 2 * i : 2 * i + 2] = Hi[:, i]
+        G[:, :, 2 * m : 3 * m] = np.transpose(dF_dl0, (0, 2, 1))
+        G[:, :, 3 * m : 4 * m] = np.transpose((T / EA)[..., None] * u, (0, 2, 1))
+        G[:, :, 4 * m :] = np.transpose(dF_dl0 * D[..., None], (0, 2, 1))
+        J = np.linalg.solve(H, G)
+        if self.pulley_radius_mm > 0.0:
+            h = 1e-4
+            for j in range(2 * m):
+                cols = []
+                for s in (1.0, -1.0):
+                    a = self.anchors_mm.copy().ravel()
+                    a[j] += s * h
+                    cols.append(
+                        solve_equilibrium(
+                            a.reshape(m, 2), l0, EA, self.weight_N, self.pulley_radius_mm, P0=P
+                        ).position_mm
+                    )
+                J[:, :, j] = (cols[0] - cols[1]) / (2 * h)
+        return P, J
+
+    # -- inverse --------------------------------------------------------------------------------
+    def tensions_for(
+        self,
+        targets_mm,
+        pretension_N: float | None = None,
+        min_tension_N: float = DEFAULT_MIN_TENSION_N,
+        reference_tensions_N=None,
+    ) -> np.ndarray:
+        """The tension distribution (n, m) closest to the pretension (or to
+        ``reference_tensions_N`` (n, m) if given) that balances gravity at each target with every
+        tension >= ``min_tension_N`` (see the module docstring)."""
+        P = np.atleast_2d(np.asarray(targets_mm, dtype=np.float64))
+        Tp = self.mechanism.pretension_N if pretension_N is None else float(pretension_N)
+        _, u, _ = cable_geometry(PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm), P)
+        A = np.transpose(u, (0, 2, 1))  # (n, 2, m)
+        m, n = self.m, P.shape[0]
+        if reference_tensions_N is None:
+            T0 = np.full((n, m), Tp)
+        else:
+            T0 = np.array(np.broadcast_to(np.asarray(reference_tensions_N, float), (n, m)))
+        Ap = np.linalg.pinv(A)  # (n, m, 2)
+        imbalance = np.einsum("nij,nj->ni", A, T0) + self.weight_N  # (n, 2)
+        T = T0 - np.einsum("nij,nj->ni", Ap, imbalance)
+        low = np.any(T < min_tension_N, axis=1)
+        for k in np.flatnonzero(low):
+            T[k] = _constrained_tensions(A[k], T[k], T0[k], min_tension_N, k)
+        return T
+
+    def commands_for(
+        self,
+        targets_mm,
+        start_state: PlayState | None = None,
+        *,
+        pretension_N: float | None = None,
+        min_tension_N: float = DEFAULT_MIN_TENSION_N,
+        reference_tensions_N=None,
+    ) -> np.ndarray:
+        """Direction-aware commands (n, m) that put the model's end-effector exactly on the
+        targets (n, 2) when executed in this order from ``start_state`` (default: home).
+
+        The tensions are the distribution closest to the pretension (or to
+        ``reference_tensions_N``) that balances gravity, every one >= ``min_tension_N``."""
+        P = np.atleast_2d(np.asarray(targets_mm, dtype=np.float64))
+        if P.ndim != 2 or P.shape[1] != 2 or not np.all(np.isfinite(P)):
+            raise ValueError(f"targets_mm must be a finite (n, 2) array, got shape {P.shape}")
+        T = self.tensions_for(P, pretension_N, min_tension_N, reference_tensions_N)
+        lam, _, _ = cable_geometry(PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm), P)
+        l0 = lam / (1.0 + T / self.EA_N)
+        s = l0 - self.zero_length_mm
+        return invert_play(s, self.friction_half_width_mm,
+                           self.home_state() if start_state is None else start_state)
+
+
+def invert_play(effective_mm: np.ndarray, half_width: np.ndarray, state: PlayState) -> np.ndarray:
+    """Commands c (n, m) whose play-operator output ``c + delta`` equals ``effective_mm`` (n, m).
+
+    With q = c[k-1] + delta[k-1]: c = s + b if s > q, s - b if s < q, c[k-1] if s == q."""
+    s = np.asarray(effective_mm, dtype=np.float64)
+    b = np.asarray(half_width, dtype=np.float64)
+    out = np.empty_like(s)
+    q = state.last_command_mm + state.delta_mm
+    prev = state.last_command_mm.copy()
+    for k in range(s.shape[0]):
+        sk = s[k]
+        c = np.where(sk > q, sk + b, np.where(sk < q, sk - b, prev))
+        out[k] = c
+        prev = c
+        q = sk
+    return out
+
+
+def _constrained_tensions(A, T, T0, tmin, row):
+    """min ||T - T0|| s.t. A T = -w (T already satisfies it), T >= tmin: exact active-set search
+    over the null space of A (small m)."""
+    m = T.shape[0]
+    _, _, Vt = np.linalg.svd(A)
+    N = Vt[2:].T  # (m, m - 2) orthonormal null-space basis
+    # T = T + N z; minimise ||T - T0 + N z||^2 = ||N^T (T - T0) + z||^2 (+ const)
+    z0 = -N.T @ (T - T0)
+    r = tmin - T  # need N z >= r
+    best, best_cost = None, np.inf
+    for size in range(m - 1):
+        for S in itertools.combinations(range(m), size):
+            if size == 0:
+                z = z0
+            else:
+                NS = N[list(S)]
+                try:
+                    lamb = np.linalg.solve(NS @ NS.T, r[list(S)] - NS @ z0)
+                except np.linalg.LinAlgError:
+                    continue
+                z = z0 + NS.T @ lamb
+            if np.all(N @ z >= r - 1e-9):
+                cost = float(np.sum((z - z0) ** 2))
+                if cost < best_cost:
+                    best, best_cost = z, cost
+    if best is None:
+        raise ValueError(
+            f"targets_mm row {row}: no tension distribution balances gravity with every cable "
+            f">= {tmin} N (target outside the wrench-feasible workspace)"
+        )
+    return np.maximum(T + N @ best, tmin)
+
+
+# --------------------------------------------------------------------------------------------
+# identification
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ElastostaticPrior:
+    """Gaussian prior of the identification (means: the nominal design, b = friction_mean_mm)."""
+
+    anchor_sigma_mm: float = 5.0
+    zero_length_sigma_mm: float = 5.0
+    EA_rel_sigma: float = 0.2
+    friction_mean_mm: float = 0.3
+    friction_sigma_mm: float = 0.5
+
+    def mean_model(self, mechanism: Mechanism, pulley_radius_mm: float = 0.0) -> ElastostaticModel:
+        return ElastostaticModel.nominal(mechanism, pulley_radius_mm, self.friction_mean_mm)
+
+    def sigma_theta(self, mechanism: Mechanism) -> np.ndarray:
+        m = mechanism.m
+        return np.concatenate(
+            [
+                np.full(2 * m, self.anchor_sigma_mm),
+                np.full(m, self.zero_length_sigma_mm),
+                np.full(m, self.EA_rel_sigma * mechanism.cable_EA_N),
+                np.full(m, self.friction_sigma_mm),
+            ]
+        )
+
+
+def _resolve_prior(prior) -> tuple[ElastostaticPrior, bool]:
+    if prior is None:
+        return ElastostaticPrior(), False
+    if isinstance(prior, str):
+        if prior != "default":
+            raise ValueError(f"prior must be 'default', None or an ElastostaticPrior, got {prior!r}")
+        return ElastostaticPrior(), True
+    if isinstance(prior, ElastostaticPrior):
+        return prior, True
+    raise ValueError(f"prior must be 'default', None or an ElastostaticPrior, got {prior!r}")
+
+
+@dataclass(frozen=True)
+class ParameterMap:
+    """theta = base + G x: which parameters are fitted (``fit`` groups) and how."""
+
+    fit: tuple
+    G: np.ndarray  # (5m, k)
+    names: tuple  # k names of x
+    groups: tuple  # k group names
+
+    @classmethod
+    def build(cls, m: int, fit) -> ParameterMap:
+        fit = tuple(fit)
+        bad = [g for g in fit if g not in GROUPS]
+        if bad:
+            raise ValueError(f"unknown fit group(s) {bad}; known: {list(GROUPS)}")
+        if "EA" in fit and "EA_common" in fit:
+            raise ValueError("fit 'EA' or 'EA_common', not both")
+        if "friction" in fit and "friction_common" in fit:
+            raise ValueError("fit 'friction' or 'friction_common', not both")
+        cols, names, groups = [], [], []
+
+        def unit(j):
+            e = np.zeros(5 * m)
+            e[j] = 1.0
+            return e
+
+        if "anchors" in fit:
+            for i in range(m):
+                for ax, j in (("x", 0), ("y", 1)):
+                    cols.append(unit(2 * i + j))
+                    names.append(f"a{i + 1}{ax}")
+                    groups.append("anchors")
+        for grp, off, label in (("zero_length", 2, "dl"), ("EA", 3, "EA"), ("friction", 4, "b")):
+            if grp in fit:
+                for i in range(m):
+                    cols.append(unit(off * m + i))
+                    names.append(f"{label}{i + 1}")
+                    groups.append(grp)
+            if grp + "_common" in fit:
+                e = np.zeros(5 * m)
+                e[off * m : (off + 1) * m] = 1.0
+                cols.append(e)
+                names.append(f"{label}_common")
+                groups.append(grp + "_common")
+        G = np.array(cols).T if cols else np.zeros((5 * m, 0))
+        return cls(fit, G, tuple(names), tuple(groups))
+
+    def base(self, theta_fixed: np.ndarray) -> np.ndarray:
+        """theta with the fitted entries zeroed (the fixed part)."""
+        mask = np.any(self.G != 0, axis=1)
+        out = np.array(theta_fixed, dtype=np.float64)
+        out[mask] = 0.0
+        return out
+
+    def x_of(self, theta: np.ndarray) -> np.ndarray:
+        """The fitted coordinates of theta (a common parameter: the mean over its cables)."""
+        w = self.G / np.maximum(self.G.sum(axis=0), 1.0)
+        return w.T @ theta
+
+
+@dataclass(frozen=True, eq=False)
+class ElastostaticIdentification:
+    """Outcome of :func:`identify_elastostatic`.
+
+    model : the identified :class:`ElastostaticModel`.
+    names : names of the fitted coordinates x; x, x_std : their values and standard deviations.
+    covariance : (k, k) covariance of x, (J^T J)^-1 of the whitened problem (data + prior rows).
+    std_model : an :class:`ElastostaticModel`-shaped set of standard deviations (0 = not fitted):
+        ``anchors_mm``, ``zero_length_mm``, ``EA_N``, ``friction_half_width_mm`` attributes.
+    singular_values : of the whitened data Jacobian in prior-scaled coordinates (x / prior sigma),
+        i.e. how many noise sigmas of position one prior sigma of each combination moves.
+    condition_number : s_max / s_min of that matrix.
+    weak : descriptions of the combinations with s < ``WEAK_THRESHOLD`` (data weaker than prior).
+    rms_residual_mm, n_measurements, nfev, success, fit, noise_sigma_mm, start_state.
+    """
+
+    model: ElastostaticModel
+    names: tuple
+    x: np.ndarray
+    x_std: np.ndarray
+    covariance: np.ndarray
+    std: dict
+    singular_values: np.ndarray
+    condition_number: float
+    weak: tuple
+    rms_residual_mm: float
+    n_measurements: int
+    nfev: int
+    success: bool
+    fit: tuple
+    noise_sigma_mm: float
+    parameter_map: ParameterMap = field(repr=False)
+
+    def prediction_std(self, commands, start_state: PlayState | None = None) -> np.ndarray:
+        """Radial standard deviation (n,) mm of the predicted positions of ``commands``."""
+        _, J = self.model.sensitivity(commands, start_state)
+        Jx = J @ self.parameter_map.G
+        C = np.einsum("nik,kl,njl->nij", Jx, self.covariance, Jx)
+        return np.sqrt(np.maximum(C[:, 0, 0] + C[:, 1, 1], 0.0))
+
+
+def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism,
+                         threshold: float = 0.25, max_terms: int = 4) -> str:
+    """Name a combination ``v`` (k,) of the prior-scaled fitted coordinates in terms of the
+    parameters: exit points are expressed along / normal to their cable at the home pose."""
+    m = mechanism.m
+    # unit vectors from the home pose (0, 0) towards the exit points
+    home_u = np.asarray(mechanism.anchors_mm) / np.hypot(*mechanism.anchors_mm.T)[:, None]
+    terms: list[tuple[float, int | None, str]] = []
+    names = pmap.names
+    idx = {nm: j for j, nm in enumerate(names)}
+    for i in range(m):
+        jx, jy = idx.get(f"a{i + 1}x"), idx.get(f"a{i + 1}y")
+        if jx is not None:
+            ux, uy = home_u[i]
+            along = ux * v[jx] + uy * v[jy]
+            normal = -uy * v[jx] + ux * v[jy]
+            terms.append((along, i, "exit point along its cable"))
+            terms.append((normal, i, "exit point normal to its cable"))
+    labels = {"dl": "zero length", "EA": "EA", "b": "friction"}
+    for j, nm in enumerate(names):
+        if nm.startswith("a"):
+            continue
+        label, rest = (nm.split("_")[0], "common") if nm.endswith("_common") else (
+            nm.rstrip("0123456789"), nm[len(nm.rstrip("0123456789")):])
+        if rest == "common":
+            terms.append((v[j], None, f"common {labels[label]}"))
+        else:
+            terms.append((v[j], int(rest) - 1, labels[label]))
+    big = [t for t in terms if abs(t[0]) >= threshold]
+    big.sort(key=lambda t: -abs(t[0]))
+    big = big[:max_terms]
+    if not big:
+        big = sorted(terms, key=lambda t: -abs(t[0]))[:2]
+    cables = {t[1] for t in big}
+    if len(cables) == 1 and None not in cables:
+        (i,) = cables
+        return f"cable {i + 1}: " + " vs ".join(f"{t[2]} ({t[0]:+.2f})" for t in big)
+    return " vs ".join(
+        (f"cable {t[1] + 1} " if t[1] is not None else "") + f"{t[2]} ({t[0]:+.2f})" for t in big
+    )
+
+
+def identify_elastostatic(
+    mechanism: Mechanism,
+    commands,
+    measured,
+    *,
+    prior="default",
+    fit=DEFAULT_FIT,
+    noise_sigma_mm: float = 0.16,
+    pulley_radius_mm: float = 0.0,
+    start_state: PlayState | None = None,
+    initial: ElastostaticModel | None = None,
+    max_nfev: int = 200,
+    weak_threshold: float = WEAK_THRESHOLD,
+) -> ElastostaticIdentification:
+    """Identify the elastostatic model from measured positions of commands executed in order.
+
+    Parameters
+    ----------
+    mechanism : the nominal mechanism.
+    commands : (N, m) drive lengths in execution order, from ``start_state`` (default home).
+    measured : (N, 2) measured positions, mm.
+    prior : ``"default"`` (:class:`ElastostaticPrior`), an :class:`ElastostaticPrior`, or None (no
+        prior rows: plain least squares, e.g. for noise-free data).
+    fit : groups to fit, from ``GROUPS``; the others stay at the prior mean (or ``initial``).
+    noise_sigma_mm : measurement noise per axis (whitening).
+    pulley_radius_mm : fixed, known pulley radius.
+    initial : start (and fixed values) of the fit; default the prior mean model.
+    """
+    c = np.asarray(commands, dtype=np.float64)
+    y = np.asarray(measured, dtype=np.float64)
+    m = mechanism.m
+    if c.ndim != 2 or c.shape[1] != m:
+        raise ValueError(f"commands must have shape (N, {m}), got {c.shape}")
+    if y.shape != (c.shape[0], 2):
+        raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
+    for name, a in (("commands", c), ("measured", y)):
+        if not np.all(np.isfinite(a)):
+            row = int(np.argwhere(~np.isfinite(a))[0, 0])
+            raise ValueError(f"{name} row {row} is not finite")
+    if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
+        raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
+    pri, use_prior = _resolve_prior(prior)
+    pmap = ParameterMap.build(m, fit)
+    k = pmap.G.shape[1]
+    N = c.shape[0]
+    if not use_prior and 2 * N < k:
+        raise ValueError(f"{N} measurements cannot identify {k} parameters without a prior")
+    state = home_state(mechanism) if start_state is None else start_state
+    mean_model = pri.mean_model(mechanism, pulley_radius_mm)
+    start_model = mean_model if initial is None else initial
+    theta_prior = mean_model.theta
+    sig_theta = pri.sigma_theta(mechanism)
+    x_prior = pmap.x_of(theta_prior)
+    x_sigma = pmap.x_of(sig_theta)
+    base = pmap.base(start_model.theta)
+    x0 = pmap.x_of(start_model.theta)
+    G = pmap.G
+
+    # Internal coordinates xi: the stiffness as a log-compliance eta = ln(EA_nom / EA) (the
+    # stretch T l0 / EA is linear in the compliance and EA stays positive), the friction half
+    # width as b = |xi| (b >= 0 without bounds), everything else as is; unbounded
+    # Levenberg-Marquardt. (Fitted in EA itself with a bounded trust-region method, the problem
+    # stalled in local minima at low EA on draws with +-20 % EA.) Prior, covariance and
+    # report are in natural units.
+    ea = np.array([grp.startswith("EA") for grp in pmap.groups])
+    fr = np.array([grp.startswith("friction") for grp in pmap.groups])
+    ea_nom = float(mechanism.cable_EA_N)
+
+    def nat(xi):
+        return np.where(ea, ea_nom * np.exp(-np.where(ea, xi, 0.0)), np.where(fr, np.abs(xi), xi))
+
+    def dnat(xi):
+        return np.where(ea, -ea_nom * np.exp(-np.where(ea, xi, 0.0)),
+                        np.where(fr, np.where(xi < 0, -1.0, 1.0), 1.0))
+
+    xi0 = np.where(ea, np.log(ea_nom / np.where(ea, np.maximum(x0, 1e-9), 1.0)), x0)
+    xi_scale = np.where(ea, x_sigma / ea_nom, x_sigma)
+    template = start_model
+
+    def model_of(x):
+        return template.with_theta(base + G @ x)
+
+    def resid(x):
+        P = model_of(x).predict(c, state)
+        r = ((y - P) / noise_sigma_mm).ravel()
+        if use_prior:
+            r = np.concatenate([r, (x - x_prior) / x_sigma])
+        return r
+
+    def jac(x):
+        _, J = model_of(x).sensitivity(c, state)
+        Jd = -(J @ G).reshape(2 * N, k) / noise_sigma_mm
+        if use_prior:
+            Jd = np.vstack([Jd, np.diag(1.0 / x_sigma)])
+        return Jd
+
+    # The weakest direction is a common EA scale, along which the cost has a second basin at
+    # low EA: start from several common stiffness scales and keep the lowest cost.
+    sol, nfev = None, 0
+    for shift in (STIFFNESS_STARTS if ea.any() else (0.0,)):
+        cand = least_squares(
+            lambda xi: resid(nat(xi)), np.where(ea, xi0 + shift, xi0),
+            jac=lambda xi: jac(nat(xi)) * dnat(xi)[None, :],
+            x_scale=xi_scale, method="lm", ftol=1e-15, xtol=1e-15, gtol=1e-15,
+            max_nfev=max_nfev,
+        )
+        nfev += int(cand.nfev)
+        if sol is None or cand.cost < sol.cost - 1e-12 * max(1.0, sol.cost):
+            sol = cand
+    x = nat(sol.x)
+    model = model_of(x)
+    Jw = jac(x)
+    Jdata = Jw[: 2 * N]
+    # covariance of x: (J^T J)^-1 of the whitened problem
+    JtJ = Jw.T @ Jw
+    cov = np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True)
+    x_std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    # identifiability: whitened data Jacobian in prior-scaled coordinates
+    Js = Jdata * x_sigma[None, :]
+    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    if sv.shape[0] < k:
+        sv = np.concatenate([sv, np.zeros(k - sv.shape[0])])
+        Vt = np.vstack([Vt, np.zeros((k - Vt.shape[0], k))])
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    weak = tuple(
+        f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
+        for j in range(k) if sv[j] < weak_threshold
+    )
+    theta_std = np.abs(G) @ x_std
+    std = {
+        "anchors_mm": theta_std[: 2 * m].reshape(m, 2),
+        "zero_length_mm": theta_std[2 * m : 3 * m],
+        "EA_N": theta_std[3 * m : 4 * m],
+        "friction_half_width_mm": theta_std[4 * m :],
+    }
+    P = model.predict(c, state)
+    rms = float(np.sqrt(np.mean(np.sum((y - P) ** 2, axis=1))))
+    return ElastostaticIdentification(
+        model=model, names=pmap.names, x=x, x_std=x_std, covariance=cov, std=std,
+        singular_values=sv, condition_number=cond, weak=weak, rms_residual_mm=rms,
+        n_measurements=N, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
+        noise_sigma_mm=float(noise_sigma_mm), parameter_map=pmap,
+    )
+
+
+__all__ = [
+    "DEFAULT_FIT",
+    "DEFAULT_MIN_TENSION_N",
+    "GROUPS",
+    "ElastostaticIdentification",
+    "ElastostaticModel",
+    "ElastostaticPrior",
+    "ParameterMap",
+    "describe_combination",
+    "home_command",
+    "home_state",
+    "identify_elastostatic",
+    "invert_play",
+]

@@ -1,0 +1,195 @@
+"""Stable-Baselines3 agents on the compensation env: budget, shapes, determinism, learning."""
+
+import random
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import torch  # noqa: E402
+from stable_baselines3.common.env_checker import check_env  # noqa: E402
+
+import cdpm_env  # noqa: E402, F401  (registers the ids)
+import optimizers  # noqa: E402
+from cdpm_env.envs.compensation import CompensationEnv  # noqa: E402
+from optimizers.rl import (  # noqa: E402
+    ALGOS,
+    DEFAULT_STEPS,
+    QUICK_CONFIG,
+    TINY_CONFIG,
+    RLAgent,
+    TrainResult,
+)
+
+M = 4  # cables of the shipped scenarios
+
+
+def make_env(scenario="li2023", trajectory="line"):
+    return CompensationEnv(scenario=scenario, trajectory=trajectory, rig_seed=0)
+
+
+def zero_action_error(env, seed):
+    env.reset(seed=seed)
+    errors = []
+    for _ in range(len(env.targets_mm)):
+        *_, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        errors.append(info["error_mm"])
+    return float(np.mean(errors))
+
+
+def policy_params(agent):
+    return {k: v.detach().clone() for k, v in agent.model.policy.state_dict().items()}
+
+
+def assert_same_params(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+# ----------------------------------------------------------------------------- the env
+
+
+@pytest.mark.parametrize("wrapped", [False, True])
+def test_sb3_check_env_passes_without_warnings(wrapped):
+    env = (gym.make("cdpm_env/Compensation-v0", rig_seed=0) if wrapped
+           else make_env())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, warn=True)
+
+
+# ------------------------------------------------------------------- train + corrections
+
+
+@pytest.mark.parametrize("algo, budget", [("ppo", 200), ("sac", 120), ("td3", 120)])
+def test_tiny_training_uses_exact_budget_and_gives_bounded_corrections(algo, budget):
+    env = make_env()
+    agent = RLAgent(algo, **TINY_CONFIG[algo])
+    res = agent.train(env, total_timesteps=budget, seed=3)
+    assert isinstance(res, TrainResult)
+    assert res.steps == budget  # PPO: 200 = 3 rollouts of 64 + 8 steps not learnt from
+    assert res.algo == algo and res.seed == 3 and res.wall_s > 0 and res.steps_per_s > 0
+    n_ep = budget // 50  # the line has 50 targets: one episode per 50 steps
+    assert res.episode_rewards.shape == res.episode_lengths.shape == (n_ep,)
+    assert np.all(res.episode_lengths == 50)
+    np.testing.assert_allclose(-res.episode_rewards / 50, res.episode_mean_error_mm, rtol=1e-12)
+
+    actions, infos = agent.corrections(env, seed=0)
+    assert actions.shape == (50, M) and actions.dtype == np.float32
+    assert np.all(np.abs(actions) <= 1.0) and np.all(np.isfinite(actions))
+    assert len(infos) == 50 and all(not i["action_clipped"] for i in infos)
+    np.testing.assert_array_equal(infos[7]["target_mm"], env.targets_mm[7])
+    # act() is the same deterministic policy, one observation at a time
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(agent.act(obs), actions[0])
+
+
+def test_env_factory_and_targets_array():
+    agent = RLAgent("ppo", **TINY_CONFIG["ppo"])
+    res = agent.train(lambda: make_env(trajectory="circle"), total_timesteps=64, seed=0)
+    assert res.steps == 64 and res.episode_rewards.size == 1  # circle: 51 targets
+    targets = np.array([[0.0, 0.0], [50.0, -20.0], [-100.0, 120.0]])
+    out = agent.corrections(targets, seed=1)
+    assert out.actions.shape == (3, M)
+    np.testing.assert_array_equal([i["target_mm"] for i in out.infos], targets)
+    assert out.error_mm.shape == out.true_error_mm.shape == (3,)
+
+
+@pytest.mark.parametrize("algo, budget", [("ppo", 200), ("sac", 120)])
+def test_same_seed_bit_identical_policy_other_seed_differs(algo, budget):
+    runs = {}
+    for key, seed in [("a", 5), ("b", 5), ("c", 6)]:
+        agent = RLAgent(algo, **TINY_CONFIG[algo])
+        res = agent.train(make_env(), budget, seed)
+        runs[key] = (policy_params(agent), agent.corrections(make_env(), seed=0).actions,
+                     res.episode_rewards)
+    assert_same_params(runs["a"][0], runs["b"][0])
+    np.testing.assert_array_equal(runs["a"][1], runs["b"][1])
+    np.testing.assert_array_equal(runs["a"][2], runs["b"][2])
+    assert not np.array_equal(runs["a"][1], runs["c"][1])
+
+
+def test_global_rng_states_and_threads_are_restored():
+    random.seed(1)
+    np.random.seed(1)
+    torch.manual_seed(1)
+    threads = torch.get_num_threads()
+    expected = random.random(), np.random.random(), torch.rand(1).item()
+    random.seed(1)
+    np.random.seed(1)
+    torch.manual_seed(1)
+    RLAgent("td3", **TINY_CONFIG["td3"]).train(make_env(), 60, seed=0)
+    assert (random.random(), np.random.random(), torch.rand(1).item()) == expected
+    assert torch.get_num_threads() == threads
+
+
+def test_quick_configs_are_valid_sb3_arguments():
+    assert set(QUICK_CONFIG) == set(DEFAULT_STEPS) == set(TINY_CONFIG) == set(ALGOS)
+    for algo in ALGOS:
+        assert isinstance(DEFAULT_STEPS[algo], int) and DEFAULT_STEPS[algo] > 0
+        res = RLAgent(algo, **QUICK_CONFIG[algo]).train(make_env(), 60, seed=0)
+        assert res.steps == 60  # PPO's n_steps exceeds 60: a partial rollout, never learnt from
+
+
+# ------------------------------------------------------------------------------ learning
+
+
+def test_tiny_ppo_beats_zero_action_on_geometric_only():
+    """Measured over 6 seeds: 1000 steps (20 episodes) bring the mean error from 5.36 mm to
+    0.37-0.85 mm. Asserted with a wide margin on 3 seeds: below 40 % of the zero action's."""
+    for seed in range(3):
+        env = make_env(scenario="geometric_only")
+        agent = RLAgent("ppo", **TINY_CONFIG["ppo"])
+        agent.train(env, 1000, seed=seed)
+        policy = float(np.mean(agent.corrections(env, seed=100).error_mm))
+        zero = zero_action_error(env, seed=100)
+        assert policy < 0.4 * zero, (seed, policy, zero)
+
+
+# -------------------------------------------------------------------- registry, errors
+
+
+def test_registry_entries_refuse_batch_objectives():
+    for algo in ALGOS:
+        opt = optimizers.get(algo)
+        assert opt.name == algo
+        with pytest.raises(TypeError, match=r"RLAgent.*agent.train\(env"):
+            opt.minimize(lambda X: np.sum(X**2, axis=1), [[-1.0, 1.0]], 10, seed=0)
+        agent = opt.agent()
+        assert isinstance(agent, RLAgent) and agent.hyper == QUICK_CONFIG[algo]
+
+
+def test_import_optimizers_does_not_import_sb3_or_torch():
+    code = ("import sys, optimizers; optimizers.get('ppo'); "
+            "print(sorted(m for m in ('torch', 'stable_baselines3', 'gymnasium') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_validation():
+    with pytest.raises(ValueError, match="algo"):
+        RLAgent("dqn")
+    with pytest.raises(ValueError, match="device"):
+        RLAgent("ppo", device="cuda")
+    with pytest.raises(TypeError, match="seed"):
+        RLAgent("ppo", seed=1)
+    with pytest.raises(ValueError, match="action_noise_sigma"):
+        RLAgent("ppo", action_noise_sigma=0.1)
+    agent = RLAgent("ppo", **TINY_CONFIG["ppo"])
+    with pytest.raises(RuntimeError, match="train"):
+        agent.corrections(make_env())
+    with pytest.raises(ValueError, match="total_timesteps"):
+        agent.train(make_env(), 0, seed=0)
+    with pytest.raises(TypeError, match="total_timesteps"):
+        agent.train(make_env(), 10.5, seed=0)
+    with pytest.raises(ValueError, match="seed"):
+        agent.train(make_env(), 10, seed=None)
+    with pytest.raises(TypeError, match="env"):
+        agent.train(42, 10, seed=0)
