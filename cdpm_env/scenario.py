@@ -22,8 +22,10 @@ same tables, or a :class:`Scenario`. Schema (every key is required; units are in
     noise_sigma_mm = 0.16            # Gaussian measurement noise per axis
 
 Unknown keys, missing keys and bad values raise ``ValueError`` naming the key, e.g.
-``[truth] friction_N must be >= 0, got -1.0``. No key has a default: a scenario file says
-everything about the machine it describes.
+``[truth] friction_N must be >= 0, got -1.0``. Every key of DESIGN.md's published schema is
+required; the two this project added, ``drive_segment_mm`` and ``damping_N_s_per_mm``, default to
+1500 mm and 0.03 N s/mm when left out (:data:`TRUTH_DEFAULTS`), so a file written to the
+published schema loads unchanged.
 
 The truth of a rig is drawn by :func:`draw_truth` from a ``numpy.random.Generator`` in this fixed
 order (all draws are made even when a sigma is 0, so changing one sigma never shifts the others):
@@ -58,6 +60,9 @@ TRUTH_KEYS = (
 )
 SENSOR_KEYS = ("noise_sigma_mm",)
 EA_REL_SIGMA_MAX = 0.25
+#: Keys beyond DESIGN.md's schema take these defaults when a file leaves them out, so a scenario
+#: written to the published schema loads as it is (the shipped files state every key).
+TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03}
 
 
 def _number(where: str, key: str, value: Any) -> float:
@@ -106,6 +111,8 @@ class TruthSpec:
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any]) -> TruthSpec:
+        if isinstance(table, Mapping):
+            table = {**TRUTH_DEFAULTS, **table}
         return cls(**_check_table("[truth]", table, TRUTH_KEYS))
 
     def to_mapping(self) -> dict:

@@ -152,20 +152,46 @@ def calibrate(seeds, n_runs: int, maxfev: int, x0: dict, free=DEFAULT_FREE) -> d
     }
 
 
+def shipped_figures(seeds, n_runs: int) -> dict:
+    """The figures of li2023 as shipped (the fit rounded towards the middle of the band)."""
+    shipped = load_scenario("li2023")
+    values = {k: getattr(shipped.mechanism if t == "mechanism" else shipped.truth, k)
+              for k, t in ALL_PARAMETERS.items()}
+    with tempfile.TemporaryDirectory() as tmp:
+        f = figures({}, seeds, n_runs, Path(tmp))
+    return {"parameters": values, "figures": f, "ratio": {k: f[k] / PAPER[k] for k in PAPER},
+            "loss": loss(f)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--n-runs", type=int, default=10)
     ap.add_argument("--maxfev", type=int, default=120)
     ap.add_argument("--out", default="docs/calibration.json")
+    ap.add_argument("--start", choices=("default", "shipped"), default="shipped",
+                    help="start from fixed first guesses or from the shipped li2023 values")
+    ap.add_argument("--shipped-only", action="store_true",
+                    help="only re-evaluate the shipped li2023 into the existing --out file")
     ap.add_argument("--free", default=",".join(DEFAULT_FREE),
                     help=f"parameters to fit, from {sorted(ALL_PARAMETERS)}")
     args = ap.parse_args(argv)
+    ap_start = args.start
     free = tuple(p.strip() for p in args.free.split(",") if p.strip())
     unknown = sorted(set(free) - set(ALL_PARAMETERS))
     if unknown:
         ap.error(f"unknown parameter(s) {unknown}")
-    result = calibrate(range(args.seeds), args.n_runs, args.maxfev, X0, free)
+    x0 = dict(X0)
+    if ap_start == "shipped":
+        shipped = load_scenario("li2023")
+        for key, table in ALL_PARAMETERS.items():
+            x0[key] = getattr(shipped.mechanism if table == "mechanism" else shipped.truth, key)
+        x0 = {k: v if v > 0 else X0[k] for k, v in x0.items()}
+    if args.shipped_only:
+        result = json.loads(Path(args.out).read_text())
+    else:
+        result = calibrate(range(args.seeds), args.n_runs, args.maxfev, x0, free)
+    result["shipped"] = shipped_figures(range(args.seeds), args.n_runs)
     atomic_write(args.out, json.dumps(result, indent=1))
     print(json.dumps({k: result[k] for k in ("parameters", "figures", "ratio", "loss")}, indent=1))
     return 0

@@ -57,7 +57,8 @@ DEFAULT_METHODS = (
     "issa+idw10",
     "best",
 )
-QUICK_METHODS = ("none", "geometric", "issa", "ssa", "issa+idw40", "issa+idw20", "issa+idw10")
+QUICK_METHODS = ("none", "geometric", "issa", "ssa", "issa+idw40", "issa+idw20", "issa+idw10",
+                 "best")
 DEFAULT_SEEDS = tuple(range(10))
 DEFAULT_SCENARIO = "li2023"
 TRAJECTORIES = ("line", "circle")

@@ -8,16 +8,13 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
+from stable_baselines3.common.env_checker import check_env
 
-pytest.importorskip("stable_baselines3")
-
-import torch  # noqa: E402
-from stable_baselines3.common.env_checker import check_env  # noqa: E402
-
-import cdpm_env  # noqa: E402, F401  (registers the ids)
-import optimizers  # noqa: E402
-from cdpm_env.envs.compensation import CompensationEnv  # noqa: E402
-from optimizers.rl import (  # noqa: E402
+import cdpm_env  # noqa: F401  (registers the ids)
+import optimizers
+from cdpm_env.envs.compensation import CompensationEnv
+from optimizers.rl import (
     ALGOS,
     DEFAULT_STEPS,
     QUICK_CONFIG,
@@ -75,10 +72,13 @@ def test_tiny_training_uses_exact_budget_and_gives_bounded_corrections(algo, bud
     assert isinstance(res, TrainResult)
     assert res.steps == budget  # PPO: 200 = 3 rollouts of 64 + 8 steps not learnt from
     assert res.algo == algo and res.seed == 3 and res.wall_s > 0 and res.steps_per_s > 0
-    n_ep = budget // 50  # the line has 50 targets: one episode per 50 steps
-    assert res.episode_rewards.shape == res.episode_lengths.shape == (n_ep,)
-    assert np.all(res.episode_lengths == 50)
-    np.testing.assert_allclose(-res.episode_rewards / 50, res.episode_mean_error_mm, rtol=1e-12)
+    # the line has 50 targets: an episode is 50 steps unless a rig fault ends it early
+    n_ep = res.episode_lengths.size
+    assert n_ep >= 1 and res.episode_rewards.shape == res.episode_mean_error_mm.shape == (n_ep,)
+    assert np.all((res.episode_lengths >= 1) & (res.episode_lengths <= 50))
+    assert res.episode_lengths.sum() <= budget
+    np.testing.assert_allclose(-res.episode_rewards / res.episode_lengths,
+                               res.episode_mean_error_mm, rtol=1e-12)
 
     actions, infos = agent.corrections(env, seed=0)
     assert actions.shape == (50, M) and actions.dtype == np.float32

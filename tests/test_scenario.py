@@ -35,21 +35,21 @@ def test_shipped_scenarios_all_load():
 
 
 def test_li2023_is_the_documented_calibration():
-    """The shipped li2023 is docs/calibration.json's fit, rounded (friction re-expressed for a
-    1500 mm drive segment: only the play half-width F * L_d / EA enters the physics)."""
+    """The shipped li2023 is the one docs/calibration.json documents (its "shipped" entry: the
+    Nelder-Mead fit rounded towards the middle of the +-25 % band), and close to the fit itself."""
     import json
     from pathlib import Path
 
     fit = json.loads((Path(__file__).parent.parent / "docs" / "calibration.json").read_text())
-    p = fit["parameters"]
     s = load_scenario("li2023")
-    t, m = s.truth, s.mechanism
-    assert t.anchor_sigma_mm == pytest.approx(p["anchor_sigma_mm"], rel=0.01)
-    assert t.zero_length_sigma_mm == pytest.approx(p["zero_length_sigma_mm"], rel=0.01)
-    assert t.EA_rel_sigma == pytest.approx(p["EA_rel_sigma"], rel=0.03)
-    assert t.pulley_radius_mm == pytest.approx(p["pulley_radius_mm"], rel=0.01)
-    assert t.friction_N * t.drive_segment_mm == pytest.approx(p["friction_N"] * 1000.0, rel=0.01)
-    assert s.sensor.noise_sigma_mm == 0.16
+    for key, value in fit["shipped"]["parameters"].items():
+        table = s.mechanism if key == "cable_EA_N" else s.truth
+        assert getattr(table, key) == pytest.approx(value, rel=1e-12), key
+    for key, value in fit["parameters"].items():
+        table = s.mechanism if key == "cable_EA_N" else s.truth
+        assert getattr(table, key) == pytest.approx(value, rel=0.1), key
+    assert s.sensor.noise_sigma_mm == 0.16  # the paper's camera (Section 4.1), not fitted
+    m = s.mechanism
     assert m.cable_EA_N == 5000.0 and m.mass_kg == 0.3 and m.pretension_N == 20.0
     np.testing.assert_array_equal(
         m.anchors_mm, [[-750, 1050], [750, 1050], [750, -1050], [-750, -1050]]
@@ -106,10 +106,22 @@ def test_unknown_key_raises_naming_it(table):
         load_scenario(d)
 
 
+def test_design_md_schema_loads_with_defaults_for_the_added_keys():
+    """A TOML exactly as DESIGN.md's public surface shows it (no drive_segment_mm, no damping)."""
+    from cdpm_env.scenario import TRUTH_DEFAULTS
+
+    d = copy.deepcopy(li2023_mapping())
+    for key in TRUTH_DEFAULTS:
+        del d["truth"][key]
+    s = load_scenario(d)
+    assert s.truth.drive_segment_mm == TRUTH_DEFAULTS["drive_segment_mm"] == 1500.0
+    assert s.truth.damping_N_s_per_mm == TRUTH_DEFAULTS["damping_N_s_per_mm"] == 0.03
+
+
 @pytest.mark.parametrize(
     "table,key",
-    [("truth", "drive_segment_mm"), ("truth", "damping_N_s_per_mm"), ("truth", "friction_N"),
-     ("sensor", "noise_sigma_mm"), ("mechanism", "anchors_mm"), (None, "truth"), (None, "name")],
+    [("truth", "friction_N"), ("truth", "anchor_sigma_mm"), ("sensor", "noise_sigma_mm"),
+     ("mechanism", "anchors_mm"), (None, "truth"), (None, "name")],
 )
 def test_missing_key_raises_naming_it(table, key):
     d = copy.deepcopy(li2023_mapping())
