@@ -211,6 +211,38 @@ def summarize(records: Sequence[dict]) -> dict:
     return {"cells": cells, "centre_bias": bias, "ratio_floor": RATIO_FLOOR}
 
 
+def compensation_problems(n_targets: int = 5, rig_seed: int = 0, scenario: str = "li2023",
+                          shift_fraction: float = 0.5) -> list[Problem]:
+    """The env's per-point cable-length problems (Eq. 21-25), as they are and shifted.
+
+    A rig of ``scenario`` (truth seed ``rig_seed``) is identified from its 50 static points
+    (:class:`cdpm_env.wrappers.GeometricCompensation`), then ``n_targets`` targets spread along
+    the line P2P3 give one problem each (:class:`cdpm_env.wrappers.CorrectionProblem`, optimum
+    Phi = 0 at dl'' = J e0, a few mm from the origin). The shifted twin optimises y = dl'' - o with
+    o uniform in +-``shift_fraction`` x the bound (``default_rng([rig_seed, k])``), so its optimum
+    sits well away from the origin. Imports ``cdpm_env`` lazily.
+    """
+    from cdpm_env.envs.compensation import CompensationEnv
+    from cdpm_env.wrappers import GeometricCompensation
+
+    env = GeometricCompensation(CompensationEnv(scenario=scenario, trajectory="line",
+                                                rig_seed=rig_seed))
+    env.reset(seed=rig_seed)
+    targets = env.unwrapped.targets_mm
+    picks = np.linspace(0, len(targets) - 1, n_targets).round().astype(int)
+    out = []
+    for k, prob in zip(picks, env.per_point_problems(targets[picks])):
+        group = f"cdpm-line{k}-4d"
+        out.append(Problem(group, prob, prob.bounds, 0.0, False, group, prob.residuals,
+                           prob.solution))
+        o = np.random.default_rng([rig_seed, int(k)]).uniform(-1, 1, prob.bounds.shape[0])
+        o *= shift_fraction * prob.bounds[:, 1]
+        sh = prob.shifted(o)
+        out.append(Problem(f"{group}-shifted", sh, sh.bounds, 0.0, True, group, sh.residuals,
+                           sh.solution))
+    return out
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     optimizers: tuple[str, ...]
@@ -218,16 +250,20 @@ class BenchmarkConfig:
     dims: tuple[int, ...]
     budget: int
     seeds: tuple[int, ...]
+    compensation_targets: int = 0  # > 0: add the env's per-point problems (centred and shifted)
 
     def problems(self) -> list[Problem]:
-        return make_problems(self.functions, self.dims)
+        problems = make_problems(self.functions, self.dims)
+        if self.compensation_targets > 0:
+            problems += compensation_problems(self.compensation_targets)
+        return problems
 
 
 ALL = ("issa", "ssa", "random", "de", "cmaes", "pso", "lsq")
 #: The full benchmark: 4 functions x d in {4, 12} x {centred, shifted}, 15 seeds.
-DEFAULT_CONFIG = BenchmarkConfig(ALL, tuple(FUNCTIONS), (4, 12), 10_000, tuple(range(1, 16)))
+DEFAULT_CONFIG = BenchmarkConfig(ALL, tuple(FUNCTIONS), (4, 12), 10_000, tuple(range(1, 16)), 5)
 #: A small fixed configuration for CI (a few seconds).
-QUICK_CONFIG = BenchmarkConfig(ALL, ("sphere", "rastrigin"), (4,), 1_000, (1, 2, 3))
+QUICK_CONFIG = BenchmarkConfig(ALL, ("sphere", "rastrigin"), (4,), 1_000, (1, 2, 3), 2)
 
 
 def run_config(config: BenchmarkConfig, extra_problems: Sequence[Problem] = ()) -> dict:
