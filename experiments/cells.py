@@ -222,11 +222,14 @@ def build_cells(methods, scenarios, seeds, trajectories, quick: bool) -> list[Ce
     """The cells of a comparison: methods x scenarios x seeds x trajectories, then the paper's.
 
     Quick: 1000 evaluations per target and 5 evaluation runs; full: 3000 and 10 (ISO 9283).
+    Learning agents run on the first (main) trajectory only.
     """
     budget, n_runs = (1000, 5) if quick else (3000, 10)
     main = [
         CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, budget=budget, n_runs=n_runs)
         for sc in scenarios for m in methods for s in seeds for t in trajectories
+        # a learning agent trains per trajectory (tens of seconds): only on the main one
+        if t == trajectories[0] or parse_method(m).kind != "rl"
     ]
     extra = [c for c in paper_cells(scenarios[0], [int(s) for s in seeds], quick) if c not in main]
     return main + extra

@@ -39,6 +39,7 @@ _REGISTRY: dict[str, Callable[[], object]] = {
     "pso": PSO,
     "lsq": LeastSquares,
 }
+_REGISTRY.update(__import__("optimizers.rl", fromlist=["FACTORIES"]).FACTORIES)  # ppo, sac, td3
 
 
 def register(name: str, factory: Callable[[], object]) -> None:

@@ -42,11 +42,13 @@ ALGOS = ("ppo", "sac", "td3")
 
 #: Tiny configurations for tests: a few seconds per thousand steps.
 TINY_CONFIG: dict[str, dict[str, Any]] = {
-    "ppo": {"n_steps": 64, "batch_size": 32, "n_epochs": 4, "net_arch": [32, 32]},
+    "ppo": {"n_steps": 64, "batch_size": 32, "n_epochs": 4, "net_arch": [32, 32],
+            "learning_rate": 1e-3, "gamma": 0.5, "log_std_init": -1.5},
     "sac": {"learning_starts": 50, "buffer_size": 2_000, "batch_size": 32, "train_freq": 1,
-            "net_arch": [32, 32]},
+            "net_arch": [32, 32], "learning_rate": 1e-3, "gamma": 0.5},
     "td3": {"learning_starts": 50, "buffer_size": 2_000, "batch_size": 32, "train_freq": 1,
-            "net_arch": [32, 32], "action_noise_sigma": 0.1},
+            "net_arch": [32, 32], "learning_rate": 1e-3, "gamma": 0.5,
+            "action_noise_sigma": 0.1},
 }
 
 #: Configurations of ``experiments.compare``: ``RLAgent(algo, **QUICK_CONFIG[algo])`` trained for
@@ -66,7 +68,7 @@ QUICK_CONFIG: dict[str, dict[str, Any]] = {
 }
 
 #: Env steps of one quick training (``experiments.compare`` uses them unless told otherwise).
-DEFAULT_STEPS: dict[str, int] = {"ppo": 15_000, "sac": 3_000, "td3": 3_000}
+DEFAULT_STEPS: dict[str, int] = {"ppo": 12_000, "sac": 4_000, "td3": 5_000}
 
 def _sb3_class(algo: str):
     import stable_baselines3
@@ -103,14 +105,18 @@ def _check_seed(seed) -> int:
 
 
 @contextlib.contextmanager
-def _preserve_global_rngs():
-    """Restore the global ``random``, ``numpy.random`` and ``torch`` states that SB3 reseeds."""
+def _torch_session(threads: int):
+    """Run with ``threads`` torch threads; restore the thread count and the global ``random``,
+    ``numpy.random`` and ``torch`` RNG states (which SB3 reseeds) afterwards."""
     import torch
 
     states = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
     try:
         yield
     finally:
+        torch.set_num_threads(old_threads)
         random.setstate(states[0])
         np.random.set_state(states[1])
         torch.set_rng_state(states[2])
@@ -234,7 +240,10 @@ class RLAgent:
     ``net_arch`` (hidden layer sizes, into ``policy_kwargs``), ``log_std_init`` (PPO's initial
     log standard deviation, into ``policy_kwargs``), ``action_noise_sigma`` (SAC/TD3: Gaussian
     exploration noise of that standard deviation on every action coordinate), ``policy``
-    (default ``"MlpPolicy"``). ``device`` is always ``"cpu"``; ``seed`` is given to :meth:`train`.
+    (default ``"MlpPolicy"``), ``torch_threads`` (default 1: torch's intra-op threads during
+    :meth:`train` and :meth:`corrections`, restored afterwards; these small networks run several times faster
+    on one thread than on two, and much faster when other processes share the cores).
+    ``device`` is always ``"cpu"``; ``seed`` is given to :meth:`train`.
     """
 
     def __init__(self, algo: str, **hyper: Any) -> None:
@@ -248,12 +257,16 @@ class RLAgent:
         if self.algo == "ppo" and "action_noise_sigma" in hyper:
             raise ValueError("action_noise_sigma: PPO explores with its own policy noise "
                              "(use log_std_init)")
+        threads = hyper.pop("torch_threads", 1)
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+            raise ValueError(f"torch_threads: expected an int >= 1, got {threads!r}")
+        self.torch_threads = int(threads)
         self.hyper = dict(hyper)
         self.model = None  # the SB3 model after train()
         self._env_config: dict[str, Any] | None = None
 
     def __repr__(self) -> str:
-        return f"RLAgent({self.algo!r}, **{self.hyper!r})"
+        return f"RLAgent({self.algo!r}, torch_threads={self.torch_threads}, **{self.hyper!r})"
 
     def _build(self, vec_env, seed: int):
         hyper = dict(self.hyper)
@@ -296,7 +309,7 @@ class RLAgent:
         recorder = _recorder_class()(env)
         stop = _stop_at_class()(budget)
         t0 = time.perf_counter()
-        with _preserve_global_rngs():
+        with _torch_session(self.torch_threads):
             vec_env = DummyVecEnv([lambda: recorder])
             model = self._build(vec_env, seed)
             if self.algo == "ppo":
@@ -350,12 +363,13 @@ class RLAgent:
         obs, _ = env.reset(seed=seed)
         actions, infos = [], []
         done = False
-        while not done:
-            a = self.act(obs)
-            obs, _, terminated, truncated, info = env.step(a)
-            actions.append(a)
-            infos.append(info)
-            done = terminated or truncated
+        with _torch_session(self.torch_threads):
+            while not done:
+                a = self.act(obs)
+                obs, _, terminated, truncated, info = env.step(a)
+                actions.append(a)
+                infos.append(info)
+                done = terminated or truncated
         return Corrections(np.array(actions, dtype=np.float32), tuple(infos))
 
     def _env_for_targets(self, targets):
@@ -407,9 +421,9 @@ class RLMinimizer:
         raise TypeError(
             f"{self.name!r} is a reinforcement-learning agent: it does not minimise a batch "
             f"objective fun(X). Train it on the env instead: "
-            f"agent = optimizers.get({self.name!r}).agent()  # or optimizers.rl.RLAgent("
-            f"{self.name!r}, **hyper); agent.train(env, total_timesteps, seed); "
-            f"agent.corrections(env). Its budget is env steps."
+            f"agent = optimizers.get({self.name!r}).agent() (or optimizers.rl.RLAgent("
+            f"{self.name!r}, **hyper)), then agent.train(env, total_timesteps, seed) and "
+            f"agent.corrections(env); its budget is env steps, not evaluations."
         )
 
 

@@ -33,7 +33,8 @@ class Counting:
 
 
 def test_registry():
-    assert optimizers.available() == sorted(NAMES)
+    # the batch optimisers, plus the Stable-Baselines3 agents (which train on the env instead)
+    assert optimizers.available() == sorted([*NAMES, "ppo", "sac", "td3"])
     for name in NAMES:
         opt = optimizers.get(name)
         assert opt.name == name and callable(opt.minimize)

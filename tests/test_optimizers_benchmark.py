@@ -57,4 +57,11 @@ def test_tiny_benchmark_reports_centre_bias_for_every_optimizer():
 def test_configs():
     assert len(bm.DEFAULT_CONFIG.seeds) >= 15
     assert set(bm.DEFAULT_CONFIG.dims) == {4, 12}
-    assert len(bm.QUICK_CONFIG.problems()) == 4
+    problems = bm.QUICK_CONFIG.problems()
+    # 2 functions x 1 dim x {centred, shifted}, plus 2 compensation targets x {as is, shifted}
+    assert len(problems) == 4 + 2 * bm.QUICK_CONFIG.compensation_targets
+    comp = [p for p in problems if p.name.startswith("cdpm")]
+    assert sum(p.shifted for p in comp) == len(comp) // 2
+    for p in comp:  # the known optimum: Phi = 0 at dl'' = J e0 (shifted: J e0 - o)
+        assert p.fun(p.x_opt[None, :])[0] == pytest.approx(0.0, abs=1e-9)
+        assert np.all(p.x_opt > p.bounds[:, 0]) and np.all(p.x_opt < p.bounds[:, 1])
