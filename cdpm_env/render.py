@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .fileio import atomic_write
 
 BACKGROUND = (255, 255, 255)
 FRAME_COLOR = (60, 60, 60)
@@ -202,20 +203,4 @@ def save_png(frame: Any, path: str | os.PathLike) -> Path:
     The bytes go to a temporary file in the same directory, which is then renamed over ``path``
     (``os.replace``). On any failure (missing directory, bad frame, full disk) the temporary file
     is removed and ``path`` is left as it was."""
-    path = Path(path)
-    data = encode_png(frame)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    return atomic_write(path, encode_png(frame))

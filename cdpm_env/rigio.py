@@ -24,9 +24,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +32,7 @@ import numpy as np
 import tomllib
 
 from .elastostatic import ElastostaticIdentification, ElastostaticModel
+from .fileio import atomic_write
 from .mechanism import MECHANISM_KEYS, Mechanism
 from .planning import nominal_commands
 
@@ -46,20 +45,8 @@ class RigIOError(ValueError):
 # writing
 # --------------------------------------------------------------------------------------------
 def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same directory and os.replace."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write ``text`` to ``path`` atomically (:func:`cdpm_env.fileio.atomic_write`)."""
+    atomic_write(path, text)
 
 
 def _fmt(v) -> str:

@@ -11,16 +11,16 @@ ignored with a warning and the cell is recomputed.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
 import os
-import tempfile
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+from cdpm_env.fileio import atomic_open as _atomic_open
+from cdpm_env.fileio import atomic_write as _atomic_write
 
 #: The packages whose source files enter :func:`source_hash`.
 SOURCE_PACKAGES = ("cdpm_env", "optimizers", "experiments")
@@ -68,38 +68,14 @@ def hash_key(obj: Any, *, with_source: bool = True) -> str:
 # ---------------------------------------------------------------------------------- atomic
 
 
-@contextlib.contextmanager
-def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator[Any]:
-    """Open a temporary file next to ``path``; on success it replaces ``path`` atomically.
-
-    On any exception inside the block the temporary file is removed and ``path`` is left as it
-    was (absent, or the previous complete version): a failed write never leaves half a file.
-    """
-    if mode not in ("w", "wb"):
-        raise ValueError(f"mode: expected 'w' or 'wb', got {mode!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        if mode == "w":
-            kwargs.setdefault("encoding", "utf-8")
-            kwargs.setdefault("newline", "")
-        with os.fdopen(fd, mode, **kwargs) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs):
+    """:func:`cdpm_env.fileio.atomic_open`, creating missing parent directories."""
+    return _atomic_open(path, mode, make_dirs=True, **kwargs)
 
 
 def atomic_write(path: str | os.PathLike, data: str | bytes) -> Path:
-    """Write ``data`` (text or bytes) to ``path`` atomically; returns the path."""
-    with atomic_open(path, "wb" if isinstance(data, bytes) else "w") as fh:
-        fh.write(data)
-    return Path(path)
+    """:func:`cdpm_env.fileio.atomic_write`, creating missing parent directories."""
+    return _atomic_write(path, data, make_dirs=True)
 
 
 def normalize_record(record: dict) -> dict:

@@ -235,7 +235,10 @@ def paper_section(records: Sequence[Mapping], out_dir) -> str:
         "The paper's errors come from its own (unpublished) geometric errors; ours from the "
         "`geometric_only` scenario's draws, so only the pattern compares: a smooth, "
         "trigonometric-looking error before (Fig. 6) and an error at the optimiser's precision "
-        "after (Fig. 7).",
+        "after (Fig. 7). The paper's ~1e-14 mm after ISSA is measured in its linear error model "
+        "(Eq. 22), where ISSA indeed reaches ~1e-9 mm and below (Fig. 4 analogue above, and the "
+        "optimiser benchmark's `cdpm-*` problems); ours is the error on the rig, whose forward "
+        "kinematics is not linear, so the first-order step of Eq. 22 leaves ~0.01 mm.",
         "",
         "| figure | paper | ours |",
         "|---|---|---|",
