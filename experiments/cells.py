@@ -102,6 +102,8 @@ def _evaluations(layered) -> int:
     while hasattr(e, "env"):
         for res in getattr(e, "optimization_results", []) or []:
             total += int(res.nfev)
+        # model-based layers: the least-squares fit's model evaluations (cdpm_env.best)
+        total += int(getattr(getattr(e, "identification", None), "nfev", 0) or 0)
         e = e.env
     return total
 
