@@ -12,12 +12,13 @@ exact carries about ``T_pre`` when the end-effector sits at the commanded point.
 
 from __future__ import annotations
 
-import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
+import tomllib
 
 GRAVITY_M_S2 = 9.81
 
@@ -138,7 +139,7 @@ class Mechanism:
     def from_mapping(cls, table: Mapping[str, Any], where: str = "[mechanism]") -> Mechanism:
         """Build from a ``[mechanism]`` table; unknown or missing keys raise ``ValueError``."""
         if not isinstance(table, Mapping):
-            raise ValueError(f"{where} must be a table, got {type(table).__name__}")
+            raise ValueError(f"{where} must be a table, got {type(table).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
         unknown = sorted(set(table) - set(MECHANISM_KEYS))
         if unknown:
             raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(MECHANISM_KEYS)}")

@@ -15,7 +15,8 @@ interpolated correction on top.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -153,7 +154,7 @@ class GeometricCompensation(CommandLayer):
             self._cache[key] = self._optimised_lengths(pts)
         return mech.command_from_geometric(self._cache[key])
 
-    def per_point_problems(self, points_mm: np.ndarray) -> list["CorrectionProblem"]:
+    def per_point_problems(self, points_mm: np.ndarray) -> list[CorrectionProblem]:
         """The per-point problems of Eq. 21-25 on the identified model, one per target."""
         base = self.env.unwrapped
         weight = 1.0 if self.objective == "consistent" else 0.0
@@ -229,7 +230,7 @@ class CorrectionProblem:
         r = self.residuals(X)
         return np.sqrt(np.einsum("ki,ki->k", r, r))
 
-    def shifted(self, offset_mm: np.ndarray) -> "CorrectionProblem":
+    def shifted(self, offset_mm: np.ndarray) -> CorrectionProblem:
         """The same problem in coordinates y = dl'' - o: Phi_o(y) = Phi(y + o), bounds moved by -o."""
         offset_mm = np.asarray(offset_mm, dtype=np.float64)
         if not np.any(offset_mm):
@@ -348,9 +349,9 @@ class GridIDWCompensation(CommandLayer):
 
 __all__: Sequence[str] = [
     "CommandLayer",
+    "CorrectionProblem",
     "GeometricCompensation",
     "GridIDWCompensation",
-    "CorrectionProblem",
-    "correction_problems",
     "consistent_lengths",
+    "correction_problems",
 ]

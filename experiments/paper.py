@@ -209,10 +209,10 @@ def paper_section(records: Sequence[Mapping], out_dir) -> str:
     scenario = main_scenario(records)
     lines = ["## Reproducing Li et al. 2023 (Machines 11, 520)", ""]
     lines += [
-        f"Scenario `{scenario}`; medians [q25, q75] over seeds. Our figures use the same scoring "
+        (f"Scenario `{scenario}`; medians [q25, q75] over seeds. Our figures use the same scoring "
         "protocol for every method (ISO 9283 barycentres of repeated measured runs); the paper "
         "reports single runs. 'within 25 %' marks the seven figures the calibration of `li2023` "
-        "targets (see docs/calibration.md).",
+        "targets (see docs/calibration.md)."),
         "",
         "### Sections 4.3 and 4.4 (experiment)",
         "",
@@ -228,17 +228,32 @@ def paper_section(records: Sequence[Mapping], out_dir) -> str:
             f"[{_fmt(row['q25'])}, {_fmt(row['q75'])}] | {_fmt(row['ratio'])} | {mark} | "
             f"{_fmt(row['measurements']) if np.isfinite(row['measurements']) else 'n/a'} |"
         )
+    misses = [r["label"] for r in figures_43_44(records)
+              if r["label"] in CALIBRATION_TARGETS and not abs(r["ratio"] - 1) <= 0.25]
+    if misses:
+        lines += [
+            "",
+            "Outside the band: " + "; ".join(misses) + ". Why (measured in docs/calibration.md): "
+            "with this rig's physics the rigid 12-parameter identification absorbs cable stretch, "
+            "gravity, pretension and the EA spread (friction off, ISSA leaves the noise floor, "
+            "~0.6 mm), so what remains after ISSA is pulley-friction hysteresis, which depends on "
+            "the direction of approach and is not smooth. A 40 mm grid, whose vertices are "
+            "approached in other directions than the trajectory, adds hysteresis instead of "
+            "removing it, and the static mean after ISSA stays below the paper's. The paper's "
+            "numbers imply ~2 mm of smooth residual after ISSA that none of the modelled effects "
+            "produces; we do not invent an error source to match them.",
+        ]
     lines += [
         "",
         "### Section 3.2.2 (simulation: the circle, geometric errors only, rigid cables)",
         "",
-        "The paper's errors come from its own (unpublished) geometric errors; ours from the "
+        ("The paper's errors come from its own (unpublished) geometric errors; ours from the "
         "`geometric_only` scenario's draws, so only the pattern compares: a smooth, "
         "trigonometric-looking error before (Fig. 6) and an error at the optimiser's precision "
         "after (Fig. 7). The paper's ~1e-14 mm after ISSA is measured in its linear error model "
         "(Eq. 22), where ISSA indeed reaches ~1e-9 mm and below (Fig. 4 analogue above, and the "
         "optimiser benchmark's `cdpm-*` problems); ours is the error on the rig, whose forward "
-        "kinematics is not linear, so the first-order step of Eq. 22 leaves ~0.01 mm.",
+        "kinematics is not linear, so the first-order step of Eq. 22 leaves ~0.01 mm."),
         "",
         "| figure | paper | ours |",
         "|---|---|---|",

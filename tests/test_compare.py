@@ -30,7 +30,7 @@ def _strip(obj):
 def _run_quick(out: Path) -> dict:
     cmd = [sys.executable, "-m", "experiments.compare", "--quick", "--out", str(out),
            "--no-cache", "--no-progress", "--no-plots", "--workers", "2"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, check=False, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads((out / "summary.json").read_text())
 

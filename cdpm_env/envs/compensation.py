@@ -15,7 +15,7 @@ keeps the machine and continues its noise stream.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -58,7 +58,7 @@ class CompensationEnv(gym.Env):
     NaN or inf actions raise ``ValueError``.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(
         self,
