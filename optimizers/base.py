@@ -152,15 +152,14 @@ class BudgetedObjective:
         if f[j] < self.best_f or self.best_x is None:
             self.best_f = float(f[j])
             self.best_x = Xk[j].copy()
-        running = np.minimum.accumulate(f)
-        if self._history:
-            np.minimum(running, self._history[-1][-1], out=running)
-        self._history.append(running)
+        self._history.append(f.copy())  # values; the best-so-far curve is formed in `history`
         return f
 
     @property
     def history(self) -> np.ndarray:
-        return np.concatenate(self._history) if self._history else np.empty(0)
+        if not self._history:
+            return np.empty(0)
+        return np.minimum.accumulate(np.concatenate(self._history))
 
     def result(self, name: str, nit: int, message: str) -> OptimizeResult:
         if self.best_x is None:

@@ -34,6 +34,8 @@ import numpy as np
 
 from .base import AskTell, AskTellOptimizer
 
+_EXP_CAP = 700.0
+
 # ---------------------------------------------------------------------------- update rules
 # Pure functions: every random number is an argument, so tests can check them by hand.
 
@@ -65,9 +67,9 @@ def scrounger_update(X, ranks, n, x_producer, x_worst, A, Q) -> np.ndarray:
     ranks = np.asarray(ranks, dtype=np.float64)[:, None]
     A = np.asarray(A, dtype=np.float64)
     xp = np.asarray(x_producer, dtype=np.float64)
-    with np.errstate(over="ignore", invalid="ignore"):
-        starving = np.asarray(Q, dtype=np.float64)[:, None] * np.exp(
-            (np.asarray(x_worst) - X) / ranks**2)
+    # exp overflows past ~709; capping the exponent there changes nothing once clipped to bounds
+    exponent = np.minimum((np.asarray(x_worst) - X) / ranks**2, _EXP_CAP)
+    starving = np.asarray(Q, dtype=np.float64)[:, None] * np.exp(exponent)
     # |x_i - x_P| A+ L with A+ = A^T (A A^T)^-1: the scalar (|x_i - x_P| . A) / (A . A)
     step = (np.abs(X - xp) * A).sum(axis=1) / (A * A).sum(axis=1)
     return np.where(ranks > n / 2, starving, xp + step[:, None])
@@ -82,12 +84,15 @@ def scout_update(X, f, x_best, f_best, x_worst, f_worst, beta, K, eps=1e-50) -> 
     is the best): ``x_i + K |x_i - x_worst| / ((f_i - f_worst) + eps)``.
     """
     X = np.asarray(X, dtype=np.float64)
-    f = np.asarray(f, dtype=np.float64)[:, None]
-    edge = x_best + np.asarray(beta, dtype=np.float64) * np.abs(X - x_best)
-    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-        mid = X + np.asarray(K, dtype=np.float64)[:, None] * np.abs(X - x_worst) / (
-            (f - f_worst) + eps)
-    return np.where(f > f_best, edge, mid)
+    f = np.asarray(f, dtype=np.float64)
+    out = x_best + np.asarray(beta, dtype=np.float64) * np.abs(X - x_best)
+    at_best = ~(f > f_best)  # the K branch: rare, so computed only where it applies
+    if at_best.any():
+        K = np.asarray(K, dtype=np.float64)[at_best, None]
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            out[at_best] = X[at_best] + K * np.abs(X[at_best] - x_worst) / (
+                (f[at_best, None] - f_worst) + eps)
+    return out
 
 
 # ----------------------------------------------------------------------------------- state
