@@ -88,10 +88,10 @@ def bench_settle() -> dict:
     }
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     for r in (0.0, 20.0):
         out = bench_circle(args.repeats, r)
         print(
