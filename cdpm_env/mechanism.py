@@ -22,6 +22,11 @@ import tomllib
 
 GRAVITY_M_S2 = 9.81
 
+def weight_of(mass_kg: float) -> np.ndarray:
+    """Gravity force on a mass, (2,) N, pointing -y."""
+    return np.array([0.0, -mass_kg * GRAVITY_M_S2])
+
+
 MECHANISM_KEYS = ("anchors_mm", "mass_kg", "cable_EA_N", "pretension_N")
 
 
@@ -104,7 +109,7 @@ class Mechanism:
     @property
     def weight_N(self) -> np.ndarray:
         """Gravity force on the end-effector, (2,) N, pointing -y."""
-        return np.array([0.0, -self.mass_kg * GRAVITY_M_S2])
+        return weight_of(self.mass_kg)
 
     def command_from_geometric(self, lengths_mm: np.ndarray) -> np.ndarray:
         """The pretension rule: drive lengths ``l - T_pre * l / EA`` for geometric lengths ``l``."""

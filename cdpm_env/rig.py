@@ -235,18 +235,16 @@ class Rig:
         inside = self._inside(P)
         all_slack = np.all(slack, axis=1)
         ok = conv & inside & ~all_slack
-        messages = []
-        for k in range(n):
-            if ok[k]:
-                messages.append("")
-            elif all_slack[k]:
-                messages.append(f"row {k}: every cable is slack (end-effector at {P[k].tolist()})")
+        messages = [""] * n
+        for k in np.flatnonzero(~ok):  # only the faulty rows get a message
+            if all_slack[k]:
+                messages[k] = f"row {k}: every cable is slack (end-effector at {P[k].tolist()})"
             elif not inside[k]:
-                messages.append(
+                messages[k] = (
                     f"row {k}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
                 )
             else:
-                messages.append(f"row {k}: {what}")
+                messages[k] = f"row {k}: {what}"
         if self.on_fault == "raise" and not ok.all():
             raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
         self._play = new_state

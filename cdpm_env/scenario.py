@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import tomllib
 
-from .mechanism import Mechanism
+from .mechanism import Mechanism, weight_of
 
 TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
 TRUTH_KEYS = (
@@ -270,9 +270,7 @@ class RigTruth:
 
     @property
     def weight_N(self) -> np.ndarray:
-        from .mechanism import GRAVITY_M_S2
-
-        return np.array([0.0, -self.mass_kg * GRAVITY_M_S2])
+        return weight_of(self.mass_kg)
 
     @property
     def friction_half_width_mm(self) -> np.ndarray:
