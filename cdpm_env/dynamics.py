@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import pymunk
 
-from cdpm_env.mechanism import GRAVITY_M_S2
+from cdpm_env.mechanism import GRAVITY_M_S2, weight_of
 
 #: newtons to pymunk force units (kg*mm/s^2)
 N_TO_PYMUNK = 1000.0
@@ -287,7 +287,7 @@ class DynamicSimulator:
                 damping_N_s_per_mm = DEFAULT_DAMPING_N_S_PER_MM
         self.damping_N_s_per_mm = float(damping_N_s_per_mm)
         self.gravity = bool(gravity)
-        self.weight_N = np.array([0.0, -self.mass_kg * GRAVITY_M_S2 if gravity else 0.0])
+        self.weight_N = weight_of(self.mass_kg) if gravity else np.zeros(2)
 
         self.space = pymunk.Space()
         self.space.gravity = (0.0, -GRAVITY_MM_S2 if gravity else 0.0)

@@ -43,9 +43,10 @@ function theorem at the equilibrium: ``dP/dtheta = H^-1 dF/dtheta``), the covari
 ``(J^T J)^-1`` of the whitened problem and an identifiability report.
 
 Default prior (:class:`ElastostaticPrior`), documented in ``docs/beyond_paper.md``: exit points
-nominal +- 5 mm per coordinate, zero-length errors 0 +- 5 mm (a few mm, somewhat wider than the
-li2023 truth's 3 mm so as not to bias), EA nominal +- 20 %, b ~ N(0.3 mm, 0.5 mm) truncated at 0
-(the li2023 truth has b = 2 N * 600 mm / 5000 N = 0.24 mm).
+nominal +- 5 mm per coordinate, zero-length errors 0 +- 5 mm, EA nominal +- 20 %,
+b ~ N(0.3 mm, 0.5 mm) truncated at 0. (The calibrated li2023 truth draws exit points with
+sigma 6 mm, zero lengths with 2.9 mm, EA with 11 %, and has b = 4.12 N * 1500 mm / 5000 N
+= 1.24 mm: the prior is a weak one, not the truth's distribution.)
 """
 
 from __future__ import annotations
@@ -57,17 +58,17 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .cables import PulleyLayout, cable_geometry
-from .friction import PlayState, play_operator
-from .kinematics import inverse_kinematics
-from .mechanism import GRAVITY_M_S2, Mechanism
+from .friction import PlayState, play_operator_with_derivative
+from .mechanism import Mechanism
 from .statics import solve_equilibrium
 
 GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common")
 DEFAULT_FIT = ("anchors", "zero_length", "EA", "friction")
 DEFAULT_MIN_TENSION_N = 5.0
+#: singular value (noise sigmas per prior sigma) below which the data are weaker than the prior
 WEAK_THRESHOLD = 1.0
 # starts of the identification in log-compliance ln(EA_nom / EA): EA x 1, x 0.7, x 1.4, x 0.5
-STIFFNESS_STARTS = (0.0, float(np.log(1 / 0.7)), float(np.log(1 / 1.4)), float(np.log(2.0)))  # singular value (noise sigmas per prior sigma) below which data < prior
+STIFFNESS_STARTS = (0.0, float(np.log(1 / 0.7)), float(np.log(1 / 1.4)), float(np.log(2.0)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -75,34 +76,12 @@ STIFFNESS_STARTS = (0.0, float(np.log(1 / 0.7)), float(np.log(1 / 1.4)), float(n
 # --------------------------------------------------------------------------------------------
 def home_command(mechanism: Mechanism) -> np.ndarray:
     """The nominal pretension command of the home pose (0, 0), (m,) (== ``Rig.home_command_mm``)."""
-    return mechanism.command_from_geometric(
-        inverse_kinematics(mechanism.anchors_mm, np.zeros((1, 2)))
-    )[0]
+    return mechanism.home_command_mm
 
 
 def home_state(mechanism: Mechanism) -> PlayState:
     """The friction state after ``Rig.reset()``: delta = 0 at the home command."""
     return PlayState.at(home_command(mechanism))
-
-
-def _play_with_derivative(c: np.ndarray, b: np.ndarray, state: PlayState):
-    """The play operator (exactly :func:`play_operator`) and d delta / d b (n, m).
-
-    The start state is taken as independent of b (true for the home state, delta = 0)."""
-    delta, end = play_operator(c, b, state)
-    n, m = c.shape
-    D = np.empty((n, m))
-    g = state.last_command_mm + state.delta_mm
-    d = np.zeros(m)
-    lo = c - b
-    hi = c + b
-    for k in range(n):
-        below = g < lo[k]
-        above = g > hi[k]
-        d = np.where(below, -1.0, np.where(above, 1.0, d))
-        g = np.minimum(np.maximum(g, lo[k]), hi[k])
-        D[k] = d
-    return delta, D, end
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +162,7 @@ class ElastostaticModel:
 
     @property
     def weight_N(self) -> np.ndarray:
-        return np.array([0.0, -self.mechanism.mass_kg * GRAVITY_M_S2])
+        return self.mechanism.weight_N
 
     @property
     def theta(self) -> np.ndarray:
@@ -223,7 +202,7 @@ class ElastostaticModel:
         """``l0 = c + dl + delta`` (n, m), d delta / d b (n, m) and the end state."""
         c = self._commands(commands)
         state = self.home_state() if start_state is None else start_state
-        delta, D, end = _play_with_derivative(c, self.friction_half_width_mm, state)
+        delta, D, end = play_operator_with_derivative(c, self.friction_half_width_mm, state)
         return c + self.zero_length_mm + delta, D, end
 
     def equilibrium(self, commands, start_state: PlayState | None = None, P0=None):

@@ -11,7 +11,7 @@ sticks (delta follows -c), at the bound it slides:
 Paying out (c increasing) drives delta to -b, reeling in drives it to +b. The free length the
 statics see is ``l0 = c + dl + delta``.
 
-Why there is a Python loop: the recurrence is a clipped running sum; the clip at step k depends on
+Why there is a Python loop (in :func:`play_operator` and :func:`play_operator_with_derivative`): the recurrence is a clipped running sum; the clip at step k depends on
 the clipped state of step k - 1, so it is not an associative scan that numpy could vectorise over
 k (a cumulative sum followed by one clip is wrong as soon as the bound is hit twice). The loop over
 the n commands is the only Python loop; each step is a handful of numpy operations on (m,) arrays,
@@ -72,18 +72,8 @@ def play_operator(
     delta : (n, m) the shift after each command, mm.
     state : the state after the last command (a new object; ``state`` is not modified).
     """
-    c = np.asarray(commands, dtype=np.float64)
-    if c.ndim == 1:
-        c = c[None, :]
-    b = np.asarray(half_width, dtype=np.float64).reshape(-1)
-    m = b.shape[0]
-    if c.ndim != 2 or c.shape[1] != m:
-        raise ValueError(f"commands must have shape (n, {m}), got {c.shape}")
-    if state.delta_mm.shape != (m,):
-        raise ValueError(f"state has {state.delta_mm.shape[0]} pulleys, half_width has {m}")
-    if np.any(b < 0) or not np.all(np.isfinite(b)):
-        raise ValueError("half_width must be finite and >= 0")
-    n = c.shape[0]
+    c, b = _validated(commands, half_width, state)
+    n, m = c.shape
     out = np.empty((n, m))
     if n == 0:
         return out, state
@@ -98,3 +88,47 @@ def play_operator(
     out -= c
     np.clip(out, -b, b, out=out)  # guard the last ulp of g - c
     return out, PlayState(out[-1].copy(), c[-1].copy())
+
+
+def play_operator_with_derivative(
+    commands: np.ndarray, half_width: np.ndarray, state: PlayState
+) -> tuple[np.ndarray, np.ndarray, PlayState]:
+    """:func:`play_operator` (the same numbers) and d delta / d b ``(n, m)`` in one pass.
+
+    d delta_i / d b_i is -1 where cable i last slid paying out (clipped at -b), +1 where it last
+    slid reeling in, and 0 until it first slides; the start state is taken as independent of b
+    (true for the home state, delta = 0). Used by the identification's analytic Jacobian."""
+    c, b = _validated(commands, half_width, state)
+    n, m = c.shape
+    out = np.empty((n, m))
+    D = np.empty((n, m))
+    if n == 0:
+        return out, D, state
+    g = state.last_command_mm + state.delta_mm
+    d = np.zeros(m)
+    lo = c - b
+    hi = c + b
+    for k in range(n):
+        d = np.where(g < lo[k], -1.0, np.where(g > hi[k], 1.0, d))
+        g = np.minimum(np.maximum(g, lo[k]), hi[k])
+        out[k] = g
+        D[k] = d
+    out -= c
+    np.clip(out, -b, b, out=out)
+    return out, D, PlayState(out[-1].copy(), c[-1].copy())
+
+
+def _validated(commands, half_width, state: PlayState) -> tuple[np.ndarray, np.ndarray]:
+    """Commands as (n, m) float64 and the half widths as (m,), or ValueError."""
+    c = np.asarray(commands, dtype=np.float64)
+    if c.ndim == 1:
+        c = c[None, :]
+    b = np.asarray(half_width, dtype=np.float64).reshape(-1)
+    m = b.shape[0]
+    if c.ndim != 2 or c.shape[1] != m:
+        raise ValueError(f"commands must have shape (n, {m}), got {c.shape}")
+    if state.delta_mm.shape != (m,):
+        raise ValueError(f"state has {state.delta_mm.shape[0]} pulleys, half_width has {m}")
+    if np.any(b < 0) or not np.all(np.isfinite(b)):
+        raise ValueError("half_width must be finite and >= 0")
+    return c, b

@@ -35,14 +35,6 @@ def _anchors(anchors: np.ndarray, n: int) -> np.ndarray:
     raise ValueError(f"anchors must have shape (m, 2) or ({n}, m, 2), got {a.shape}")
 
 
-def _solve2(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve the batch of 2x2 systems ``A x = b``, A ``(n, 2, 2)``, b ``(n, 2)``, in closed form."""
-    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-    x0 = (A[:, 1, 1] * b[:, 0] - A[:, 0, 1] * b[:, 1]) / det
-    x1 = (A[:, 0, 0] * b[:, 1] - A[:, 1, 0] * b[:, 0]) / det
-    return np.stack([x0, x1], axis=1)
-
-
 def cable_vectors(anchors: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cable lengths ``(n, m)`` and unit vectors u_i ``(n, m, 2)`` (Eq. 1: L_i = l_i u_i = a_i - P)."""
     P = _points(P)

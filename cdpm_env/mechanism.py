@@ -116,6 +116,19 @@ class Mechanism:
         lengths_mm = np.asarray(lengths_mm, dtype=np.float64)
         return lengths_mm * (1.0 - self.pretension_N / self.cable_EA_N)
 
+    def nominal_command(self, points_mm: np.ndarray) -> np.ndarray:
+        """The controller's drive lengths ``(n, m)`` for positions ``(n, 2)``: inverse kinematics
+        on the nominal design (Eq. 1) followed by the pretension rule."""
+        from .kinematics import inverse_kinematics
+
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        return self.command_from_geometric(inverse_kinematics(self.anchors_mm, pts))
+
+    @property
+    def home_command_mm(self) -> np.ndarray:
+        """The nominal command of the home pose, the frame centre (0, 0), ``(m,)``."""
+        return self.nominal_command(np.zeros((1, 2)))[0]
+
     def geometric_from_command(self, commands_mm: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`command_from_geometric`."""
         commands_mm = np.asarray(commands_mm, dtype=np.float64)

@@ -47,7 +47,6 @@ from .elastostatic import (
     home_state,
 )
 from .friction import PlayState
-from .kinematics import inverse_kinematics
 from .mechanism import Mechanism
 
 SQUARE_HALF_MM = 260.0
@@ -73,8 +72,7 @@ class MeasurementPlan:
 
 def nominal_commands(mechanism: Mechanism, points_mm) -> np.ndarray:
     """The controller's nominal commands (inverse kinematics + pretension rule), (n, m)."""
-    P = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
-    return mechanism.command_from_geometric(inverse_kinematics(mechanism.anchors_mm, P))
+    return mechanism.nominal_command(points_mm)
 
 
 def candidate_grid(region_mm=None, grid_mm: float = DEFAULT_GRID_MM) -> np.ndarray:

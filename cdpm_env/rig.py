@@ -33,7 +33,7 @@ import numpy as np
 
 from . import statics
 from .friction import PlayState, play_operator
-from .kinematics import inverse_kinematics, jacobian, pseudo_inverse, solve_forward_kinematics
+from .kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
 from .scenario import RigTruth, Scenario, draw_truth, load_scenario
 
 FIDELITIES = ("kinematic", "quasi_static", "dynamic")
@@ -137,10 +137,7 @@ class Rig:
 
         self._hull = ConvexHull(self.truth.anchors_mm).equations.copy()
         self._half_width = self.truth.friction_half_width_mm
-        home = np.zeros((1, 2))
-        self.home_command_mm = self.mechanism.command_from_geometric(
-            inverse_kinematics(self.mechanism.anchors_mm, home)
-        )[0]
+        self.home_command_mm = self.mechanism.home_command_mm
         self.home_command_mm.setflags(write=False)
         self._sim = None
         if fidelity == "dynamic":
@@ -171,7 +168,7 @@ class Rig:
         that accumulates over a rig's life)."""
         self._play = PlayState.at(self.home_command_mm)
         if self._sim is not None:
-            eq = self._equilibrium(self.home_command_mm[None, :], np.zeros((1, self.m)))
+            eq, _ = self._equilibrium(self.home_command_mm[None, :], np.zeros((1, self.m)))
             self._sim.reset(
                 position_mm=eq.position_mm[0],
                 friction_state=self._play,
@@ -183,15 +180,18 @@ class Rig:
         self._noise_rng = np.random.default_rng(seed)
 
     # -- physics ------------------------------------------------------------------------------
-    def _equilibrium(self, commands: np.ndarray, delta: np.ndarray) -> statics.Equilibrium:
+    def _equilibrium(
+        self, commands: np.ndarray, delta: np.ndarray
+    ) -> tuple[statics.Equilibrium, np.ndarray]:
+        """The true equilibrium of ``commands`` with friction shifts ``delta``, and the free
+        lengths l0 = c + dl + delta it was solved for."""
         t = self.truth
         l0 = t.free_length_from_command(commands, delta)
         if np.any(l0 <= 0):
             row = int(np.argwhere(l0 <= 0)[0, 0])
             raise ValueError(f"commands_mm row {row} gives a non-positive free length")
-        return statics.solve_equilibrium(
-            t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm
-        )
+        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        return eq, l0
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
         try:
@@ -225,9 +225,8 @@ class Rig:
             what = "forward kinematics did not converge"
         elif self._sim is None:
             delta, new_state = play_operator(c, self._half_width, self._play)
-            eq = self._equilibrium(c, delta)
+            eq, l0 = self._equilibrium(c, delta)
             P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
-            l0 = self.truth.free_length_from_command(c, delta)
             what = "no equilibrium found"
         else:
             P, T, slack, conv, l0, new_state = self._run_dynamic(c)

@@ -35,6 +35,7 @@ from .elastostatic import ElastostaticIdentification, ElastostaticModel
 from .fileio import atomic_write
 from .mechanism import MECHANISM_KEYS, Mechanism
 from .planning import nominal_commands
+from .scenario import toml_value
 
 
 class RigIOError(ValueError):
@@ -49,25 +50,8 @@ def atomic_write_text(path, text: str) -> None:
     atomic_write(path, text)
 
 
-def _fmt(v) -> str:
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (bool, np.bool_)):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_fmt(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)) + "]"
-    f = float(v)
-    if math.isnan(f):
-        return "nan"
-    if math.isinf(f):
-        return "inf" if f > 0 else "-inf"
-    return repr(f)
-
-
 def _table(name: str, items: dict) -> str:
-    return f"\n[{name}]\n" + "".join(f"{k} = {_fmt(v)}\n" for k, v in items.items())
+    return f"\n[{name}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in items.items())
 
 
 def _csv_text(header: list[str], rows: np.ndarray) -> str:
@@ -99,7 +83,7 @@ def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification) -> str
     """The identified TOML: [mechanism] as given, [identified], [uncertainty], [identifiability]."""
     mdl = ident.model
     out = "# written by python -m cdpm_env.calibrate (cdpm_env.rigio)\n"
-    out += f"name = {_fmt(rig.name)}\n"
+    out += f"name = {toml_value(rig.name)}\n"
     out += _table("mechanism", rig.mechanism.to_mapping())
     out += _table(
         "identified",

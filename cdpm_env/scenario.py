@@ -1,7 +1,8 @@
 """Scenarios: the nominal mechanism, how the real machine differs from it, and the sensor.
 
 A scenario is data: a TOML file (read with the standard library's ``tomllib``), a mapping with the
-same tables, or a :class:`Scenario`. Schema (every key is required; units are in the names)::
+same tables, or a :class:`Scenario`. Schema (units are in the names; the values are the shipped
+li2023's)::
 
     name = "li2023"                  # required string
     description = "..."              # optional string
@@ -11,13 +12,13 @@ same tables, or a :class:`Scenario`. Schema (every key is required; units are in
     cable_EA_N = 5000.0
     pretension_N = 20.0
     [truth]                          # how the real machine differs; drawn per truth seed
-    anchor_sigma_mm = 3.0            # exit-point error, per coordinate, N(0, sigma^2)
-    zero_length_sigma_mm = 3.0       # zero-length error, N(0, sigma^2)
-    EA_rel_sigma = 0.0               # true EA = nominal * (1 + sigma N(0, 1)), sigma < 0.25
-    friction_N = 2.0                 # Coulomb friction of every pulley
+    anchor_sigma_mm = 6.0            # exit-point error, per coordinate, N(0, sigma^2)
+    zero_length_sigma_mm = 2.9       # zero-length error, N(0, sigma^2)
+    EA_rel_sigma = 0.11              # true EA = nominal * max(0.05, 1 + sigma N(0, 1)), sigma < 0.25
+    friction_N = 4.12                # Coulomb friction of every pulley
     pulley_radius_mm = 0.0           # 0: exit point fixed (Eq. 1)
-    drive_segment_mm = 600.0         # cable between pulley and drive (friction play width)
-    damping_N_s_per_mm = 0.02        # cable damping, dynamic fidelity only
+    drive_segment_mm = 1500.0        # cable between pulley and drive (friction play width); optional
+    damping_N_s_per_mm = 0.03        # cable damping, dynamic fidelity only; optional
     [sensor]
     noise_sigma_mm = 0.16            # Gaussian measurement noise per axis
 
@@ -37,6 +38,7 @@ order (all draws are made even when a sigma is 0, so changing one sigma never sh
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -46,6 +48,7 @@ from typing import Any
 import numpy as np
 import tomllib
 
+from .friction import half_width_mm
 from .mechanism import Mechanism, weight_of
 
 TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
@@ -63,6 +66,26 @@ EA_REL_SIGMA_MAX = 0.25
 #: Keys beyond DESIGN.md's schema take these defaults when a file leaves them out, so a scenario
 #: written to the published schema loads as it is (the shipped files state every key).
 TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03}
+
+
+def toml_value(v: Any) -> str:
+    """A TOML value: strings quoted, bools, ints, arrays (lists, tuples, numpy arrays) and floats
+    written with ``repr`` (shortest round-trip; nan and +-inf as TOML spells them)."""
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (list, tuple, np.ndarray)):
+        items = v.tolist() if isinstance(v, np.ndarray) else v
+        return "[" + ", ".join(toml_value(x) for x in items) + "]"
+    f = float(v)
+    if math.isnan(f):
+        return "nan"
+    if math.isinf(f):
+        return "inf" if f > 0 else "-inf"
+    return repr(f)
 
 
 def _number(where: str, key: str, value: Any) -> float:
@@ -198,21 +221,13 @@ class Scenario:
 
     def to_toml(self) -> str:
         """TOML text of the scenario (``load_scenario`` reads it back)."""
-
-        def fmt(v):
-            if isinstance(v, str):
-                return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-            if isinstance(v, list):
-                return "[" + ", ".join(fmt(x) for x in v) + "]"
-            return repr(float(v))
-
         d = self.to_mapping()
-        lines = [f"name = {fmt(d['name'])}"]
+        lines = [f"name = {toml_value(d['name'])}"]
         if "description" in d:
-            lines.append(f"description = {fmt(d['description'])}")
+            lines.append(f"description = {toml_value(d['description'])}")
         for table in ("mechanism", "truth", "sensor"):
             lines.append(f"\n[{table}]")
-            lines += [f"{k} = {fmt(v)}" for k, v in d[table].items()]
+            lines += [f"{k} = {toml_value(v)}" for k, v in d[table].items()]
         return "\n".join(lines) + "\n"
 
     def with_changes(self, *, name: str | None = None, **tables: Mapping[str, Any]) -> Scenario:
@@ -275,7 +290,7 @@ class RigTruth:
     @property
     def friction_half_width_mm(self) -> np.ndarray:
         """Play half width b_i = F_i L_d / EA_i (m,) mm (see :mod:`cdpm_env.friction`)."""
-        return self.friction_N * self.drive_segment_mm / self.EA_N
+        return half_width_mm(self.friction_N, self.drive_segment_mm, self.EA_N)
 
     def free_length_from_command(self, commands_mm: np.ndarray, delta_mm=0.0) -> np.ndarray:
         """l0 = c + dl + delta (the contract's law)."""

@@ -215,14 +215,6 @@ def _solve_chunk(lay, l0, EA, wx, wy, P0, tol, max_iter):
     return out_P, out_T, out_s, out_F, it
 
 
-def _residual(lay, P, T, w):
-    """|sum_i T_i u_i + w| (n,) from positions (n, 2) and tensions (n, m)."""
-    _, u, _ = _geometry(lay, P[:, 0:1], P[:, 1:2])
-    Fx = (T * u[..., 0]).sum(axis=1) + w[0]
-    Fy = (T * u[..., 1]).sum(axis=1) + w[1]
-    return np.hypot(Fx, Fy)
-
-
 def solve_equilibrium(
     anchors_mm: np.ndarray,
     free_length_mm: np.ndarray,

@@ -21,14 +21,8 @@ from cdpm_env import metrics
 from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.scenario import load_scenario
 from cdpm_env.wrappers import GeometricCompensation, GridIDWCompensation
+from experiments.cache import source_hash
 from experiments.methods import parse_method
-
-
-def source_hash() -> str:
-    """sha256 over the project's Python sources and shipped scenarios (so code changes miss the cache)."""
-    from experiments.cache import source_hash as cached_source_hash
-
-    return cached_source_hash()
 
 
 @dataclass(frozen=True)
@@ -55,8 +49,7 @@ class CellSpec:
         """sha256 of the spec, the scenario's content and the code hash."""
         spec = self.to_dict()
         spec["scenario_content"] = _scenario_fingerprint(self.scenario)
-        spec["code"] = code_hash if code_hash is not None else source_hash()
-        # (source_hash is memoised per process by experiments.cache)
+        spec["code"] = code_hash if code_hash is not None else source_hash()  # memoised
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
 
@@ -173,7 +166,7 @@ def run_cell(spec: CellSpec) -> dict:
     errors = bary - targets
     stats = metrics.error_statistics(errors)
     record = {
-        **{k: v for k, v in spec.to_dict().items()},
+        **spec.to_dict(),
         "atp_mm": float(metrics.path_accuracy(targets, measured)),
         "atp_true_mm": float(metrics.path_accuracy(targets, true)),
         "rtp_mm": float(metrics.path_repeatability(measured)) if spec.n_runs > 1 else float("nan"),

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from . import methods as _methods
 from .cache import CellCache, hash_key, source_hash
 from .executor import (
     EXECUTOR_KINDS,
@@ -30,35 +31,8 @@ from .executor import (
     run_cells,
 )
 
-DEFAULT_SCENARIO = "li2023"
+DEFAULT_SCENARIO = _methods.DEFAULT_SCENARIO
 DEFAULT_OUT = "results"
-#: Trajectories of a cell when neither experiments.methods nor experiments.cells names them.
-FALLBACK_TRAJECTORIES = ("line", "circle")
-FALLBACK_QUICK_TRAJECTORIES = ("line",)
-
-
-def _methods_module():
-    from . import methods
-
-    return methods
-
-
-def _cells_module():
-    from . import cells
-
-    return cells
-
-
-def _lookup(name: str, default: Any) -> Any:
-    """``name`` from experiments.methods, else experiments.cells, else ``default``."""
-    for mod in (_methods_module, _cells_module):
-        try:
-            m = mod()
-        except ImportError:
-            continue
-        if hasattr(m, name):
-            return getattr(m, name)
-    return default
 
 
 # -------------------------------------------------------------------- optimiser benchmark
@@ -94,9 +68,7 @@ def merge_benchmark(tasks: Sequence[BenchmarkTask], results: Sequence[dict]) -> 
     cfg = tasks[0].to_dict()["config"] if tasks else {}
     if tasks:
         cfg["optimizers"] = [t.config.optimizers[0] for t in tasks]
-    summarize = getattr(benchmark, "summarize", None)
-    summary = summarize(records) if summarize is not None else {}
-    return {"config": cfg, "records": records, "summary": summary}
+    return {"config": cfg, "records": records, "summary": benchmark.summarize(records)}
 
 
 def run_task(spec: Any) -> dict:
@@ -115,21 +87,13 @@ def run_task(spec: Any) -> dict:
 
 def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int],
                 trajectories: Sequence[str], quick: bool) -> list:
-    """The cell specs, ordered scenario > method > seed > trajectory.
+    """The cell specs (:func:`experiments.cells.build_cells`, which knows the quick configuration
+    of each method), ordered scenario > method > seed > trajectory, then the paper's cells."""
+    from . import cells  # imports cdpm_env: only when cells are built, not for --help
 
-    ``experiments.cells.build_cells(methods=, scenarios=, seeds=, trajectories=, quick=)`` if the
-    lead's module has it (it knows the quick configuration of each method); otherwise
-    ``CellSpec(method, scenario, seed, trajectory[, quick])``.
-    """
-    cells = _cells_module()
-    make = getattr(cells, "build_cells", None)
-    if make is not None:
-        return list(make(methods=list(methods), scenarios=list(scenarios), seeds=list(seeds),
-                         trajectories=list(trajectories), quick=quick))
-    names = {f.name for f in dataclasses.fields(cells.CellSpec)}
-    extra = {"quick": quick} if "quick" in names else {}
-    return [cells.CellSpec(method=m, scenario=s, seed=int(seed), trajectory=t, **extra)
-            for s in scenarios for m in methods for seed in seeds for t in trajectories]
+    return list(cells.build_cells(methods=list(methods), scenarios=list(scenarios),
+                                  seeds=list(seeds), trajectories=list(trajectories),
+                                  quick=quick))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -172,14 +136,8 @@ def resolve_scenario(s: str) -> str:
 
 
 def _method_help_text() -> str:
-    try:
-        helps = _methods_module().METHOD_HELP
-    except (ImportError, AttributeError) as exc:  # pragma: no cover - during development
-        return f"(method descriptions unavailable: {exc})"
-    if isinstance(helps, str):
-        return helps
     lines = []
-    for name, text in helps.items():
+    for name, text in _methods.METHOD_HELP.items():
         body = textwrap.fill(str(text), width=88, initial_indent="      ",
                              subsequent_indent="      ")
         lines.append(f"  {name}\n{body}")
@@ -232,27 +190,21 @@ def resolve_config(args: argparse.Namespace) -> dict:
     if args.methods:
         methods = _split(args.methods)
     else:
-        methods = list(_lookup("QUICK_METHODS" if quick else "DEFAULT_METHODS", ()))
+        methods = list(_methods.QUICK_METHODS if quick else _methods.DEFAULT_METHODS)
     if not methods:
-        raise ValueError("methods: none given and no default list in experiments.methods")
-    parse = getattr(_methods_module(), "parse_method", None)
-    if parse is not None:
-        for m in methods:
-            parse(m)  # raises ValueError naming the valid ones
+        raise ValueError("methods: none given")
+    for m in methods:
+        _methods.parse_method(m)  # raises ValueError naming the valid ones
     methods = list(dict.fromkeys(methods))
     if args.seeds:
         seeds = parse_seeds(args.seeds)
     else:
-        seeds = list(_lookup("QUICK_SEEDS" if quick else "DEFAULT_SEEDS",
-                             (0, 1, 2) if quick else tuple(range(10))))
-    scenarios = [resolve_scenario(s) for s in _split(args.scenario)] or \
-        [_lookup("DEFAULT_SCENARIO", DEFAULT_SCENARIO)]
+        seeds = list(_methods.QUICK_SEEDS if quick else _methods.DEFAULT_SEEDS)
+    scenarios = [resolve_scenario(s) for s in _split(args.scenario)] or [DEFAULT_SCENARIO]
     if args.trajectories:
         trajectories = _split(args.trajectories)
     else:
-        trajectories = list(_lookup(
-            "QUICK_TRAJECTORIES" if quick else "TRAJECTORIES",
-            FALLBACK_QUICK_TRAJECTORIES if quick else FALLBACK_TRAJECTORIES))
+        trajectories = list(_methods.QUICK_TRAJECTORIES if quick else _methods.TRAJECTORIES)
     return {"quick": quick, "methods": methods, "scenarios": list(dict.fromkeys(scenarios)),
             "seeds": seeds, "trajectories": list(dict.fromkeys(trajectories)),
             "executor": args.executor, "workers": args.workers,

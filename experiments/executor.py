@@ -23,7 +23,7 @@ import multiprocessing
 import os
 import signal
 import sys
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from .cache import CellCache, normalize_record
@@ -304,16 +304,3 @@ def run_cells(
         if own:
             ex.shutdown()
     return results  # type: ignore[return-value]
-
-
-def run_tasks(tasks: Iterable[tuple[Callable, tuple]], executor: cf.Executor | None = None
-              ) -> list[Any]:
-    """``[fn(*args) for fn, args in tasks]`` on ``executor``, results in task order."""
-    ex = SerialExecutor() if executor is None else executor
-    futs = [ex.submit(fn, *args) for fn, args in tasks]
-    try:
-        return [f.result() for f in futs]
-    except BaseException:
-        for f in futs:
-            f.cancel()
-        raise

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.stats import quartiles
+
 PAPER_43_44 = {
     # (label, method, trajectory, field): paper value
     ("static points: mean error before (mm)", "none", "workspace", "mean_error_mm"): 4.228,
@@ -62,11 +64,9 @@ def _select(records, *, method, trajectory, scenario=None, fidelity=None):
 
 
 def _quartiles(values) -> tuple[float, float, float]:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
-    if v.size == 0:
-        return (float("nan"),) * 3
-    q25, med, q75 = np.percentile(v, [25, 50, 75])
-    return float(med), float(q25), float(q75)
+    """(median, q25, q75) of the finite values (:func:`experiments.stats.quartiles`)."""
+    q = quartiles(values)
+    return q["median"], q["q25"], q["q75"]
 
 
 def _fmt(x: float) -> str:

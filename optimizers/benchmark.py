@@ -281,8 +281,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     out = run_config(QUICK_CONFIG if args.quick else DEFAULT_CONFIG)
     if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(out, fh, indent=1)
+        from cdpm_env.fileio import atomic_write
+
+        atomic_write(args.out, json.dumps(out, indent=1))
     s = out["summary"]
     for opt, cells in s["cells"].items():
         print(f"{opt:8s} centre-bias ratio {s['centre_bias'][opt]['ratio']:.3g}")

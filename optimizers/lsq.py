@@ -18,14 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from .base import (
-    BudgetedObjective,
-    BudgetExhausted,
-    Optimizer,
-    as_generator,
-    validate_bounds,
-    validate_budget,
-)
+from .base import BudgetExhausted, Optimizer
 
 
 class LeastSquares(Optimizer):
@@ -42,10 +35,6 @@ class LeastSquares(Optimizer):
                 "residuals: lsq needs the residuals of a sum-of-squares objective; pass "
                 "residuals=callable((k, d) -> (k, m)) or set fun.residuals"
             )
-        b = validate_bounds(bounds)
-        budget = validate_budget(self.default_budget(b.shape[0], options) if budget is None
-                                 else budget)
-        rng = as_generator(seed)
         cache = {}
 
         def sum_of_squares(X):
@@ -56,9 +45,8 @@ class LeastSquares(Optimizer):
             cache["R"] = R
             return np.sum(R * R, axis=1)
 
-        objective = BudgetedObjective(sum_of_squares, b, budget)
-        nit, message = self._run(objective, b, rng, cache=cache, **options)
-        return objective.result(self.name, nit, message)
+        # validation, seeding, budget and result as for every method; _run gets the cache
+        return super().minimize(sum_of_squares, bounds, budget, seed, cache=cache, **options)
 
     def _run(self, objective, bounds, rng, *, cache, x0=None, restarts=0, ftol=1e-12,
              xtol=1e-12, gtol=1e-12):

@@ -118,8 +118,7 @@ class CompensationEnv(gym.Env):
     # --- the controller's side -------------------------------------------------------------
     def nominal_command(self, points_mm: np.ndarray) -> np.ndarray:
         """Drive lengths the controller computes from the nominal model (Eq. 1 + pretension rule)."""
-        lengths = kinematics.inverse_kinematics(self.mechanism.anchors_mm, points_mm)
-        return self.mechanism.command_from_geometric(lengths)
+        return self.mechanism.nominal_command(points_mm)
 
     def command_for(self, points_mm: np.ndarray) -> np.ndarray:
         """The bottom of the compensator chain: the uncompensated command."""
@@ -198,7 +197,7 @@ class CompensationEnv(gym.Env):
             "ok": bool(res.ok[0]),
         }
         if not res.ok[0]:
-            info["fault"] = res.messages[0] if len(res.messages) else "rig fault"
+            info["fault"] = res.messages[0]
         return self._observation(), -error, terminated, False, info
 
     def render(self):
