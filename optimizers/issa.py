@@ -56,8 +56,7 @@ class ISSAState(SSAState):
 
     def _producer_step(self, Xp, ranks):
         k = Xp.shape[0]
-        R2 = self.rng.random()
-        q = self.rng.random()
+        R2, q = self.rng.random(2)
         Q = self.rng.standard_normal(k)
         omega = float(dynamic_weight(self.t, self.T, q, self.omega_max, self.omega_min))
         self.last_omega = omega

@@ -68,10 +68,11 @@ def scrounger_update(X, ranks, n, x_producer, x_worst, A, Q) -> np.ndarray:
     A = np.asarray(A, dtype=np.float64)
     xp = np.asarray(x_producer, dtype=np.float64)
     # exp overflows past ~709; capping the exponent there changes nothing once clipped to bounds
-    exponent = np.minimum((np.asarray(x_worst) - X) / ranks**2, _EXP_CAP)
+    exponent = np.minimum((np.asarray(x_worst) - X) / (ranks * ranks), _EXP_CAP)
     starving = np.asarray(Q, dtype=np.float64)[:, None] * np.exp(exponent)
-    # |x_i - x_P| A+ L with A+ = A^T (A A^T)^-1: the scalar (|x_i - x_P| . A) / (A . A)
-    step = (np.abs(X - xp) * A).sum(axis=1) / (A * A).sum(axis=1)
+    # |x_i - x_P| A+ L with A+ = A^T (A A^T)^-1: the scalar (|x_i - x_P| . A) / (A . A), and
+    # A . A = d for entries +-1
+    step = (np.abs(X - xp) * A).sum(axis=1) / A.shape[1]
     return np.where(ranks > n / 2, starving, xp + step[:, None])
 
 
@@ -146,11 +147,13 @@ class SSAState(AskTell):
         self.last_scout_k_branch = np.empty(0, dtype=bool)
 
     # -- helpers
-    def _clip(self, X):
-        # overflowing exponentials (starving step, scouts' eps denominator) end on the bounds
-        nan = np.isnan(X)
-        if nan.any():
-            X[nan] = 0.0
+    def _clip(self, X, may_be_nan: bool = True):
+        # overflowing exponentials (starving step, scouts' eps denominator) end on the bounds;
+        # only the scouts' K branch can make a NaN (inf * 0), so only then is it looked for
+        if may_be_nan:
+            nan = np.isnan(X)
+            if nan.any():
+                X[nan] = 0.0
         np.maximum(X, self.low, out=X)
         return np.minimum(X, self.high, out=X)
 
@@ -164,22 +167,25 @@ class SSAState(AskTell):
     def _producer_step(self, Xp, ranks):
         """New producer positions (before clipping) from personal bests Xp in rank order."""
         k = Xp.shape[0]
-        R2 = self.rng.random()
-        alpha = 1.0 - self.rng.random(k)  # U(0, 1]
+        u = self.rng.random(k + 1)  # R2, then alpha = 1 - u in (0, 1]
         Q = self.rng.standard_normal(k)
-        return producer_update(Xp, ranks, alpha, R2, Q, self.ST, self.T)
+        return producer_update(Xp, ranks, 1.0 - u[1:], u[0], Q, self.ST, self.T)
 
-    def _scrounger_step(self, idx):
-        k = idx.size
-        A = (self.rng.random((k, self.d)) < 0.5) * 2.0 - 1.0  # +-1 with probability 1/2
-        Q = self.rng.standard_normal(k)
+    def _follower_draws(self, k: int):
+        """All random numbers of one followers batch, in two generator calls (speed): the
+        scroungers' A (+-1, p = 1/2) and Q ~ N(0, 1), the scouts' beta ~ N(0, 1) and K ~ U(-1, 1)."""
+        s, d = self.n_scout, self.d
+        u = self.rng.random(k * d + s)
+        z = self.rng.standard_normal(k + s * d)
+        A = np.where(u[: k * d] < 0.5, 1.0, -1.0).reshape(k, d)
+        return A, z[:k], z[k:].reshape(s, d), 2.0 * u[k * d:] - 1.0
+
+    def _scrounger_step(self, idx, A, Q):
         return scrounger_update(self.pX[idx], self.ranks[self.n_prod:], self.n,
                                 self.x_producer, self.x_worst, A, Q)
 
-    def _scout_step(self):
+    def _scout_step(self, beta, K):
         idx = self.rng.permutation(self.n)[: self.n_scout]
-        beta = self.rng.standard_normal((idx.size, self.d))
-        K = self.rng.uniform(-1.0, 1.0, idx.size)
         self.last_scouts = idx
         self.last_scout_k_branch = ~(self.pfit[idx] > self.best_f)
         return idx, scout_update(self.pX[idx], self.pfit[idx], self.best_x, self.best_f,
@@ -200,17 +206,19 @@ class SSAState(AskTell):
             self._start_iteration()
             idx = self.order[: self.n_prod]
             self._idx = idx
-            return self._clip(self._producer_step(self.pX[idx], self.ranks[: self.n_prod]))
+            return self._clip(self._producer_step(self.pX[idx], self.ranks[: self.n_prod]),
+                              may_be_nan=False)
         if self.phase == "followers":
             scr = self.order[self.n_prod:]
-            new = self._scrounger_step(scr)
+            A, Q, beta, K = self._follower_draws(scr.size)
+            new = self._scrounger_step(scr, A, Q)
             if self.n_scout:
-                sc, new_sc = self._scout_step()
+                sc, new_sc = self._scout_step(beta, K)
                 self._idx = (scr, sc)
                 new = np.concatenate([new, new_sc])
             else:
                 self._idx = (scr, scr[:0])
-            return self._clip(new)
+            return self._clip(new, may_be_nan=bool(self.last_scout_k_branch.any()))
         raise RuntimeError(f"unknown phase {self.phase!r}")
 
     def tell(self, X, f):
