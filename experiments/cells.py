@@ -115,7 +115,8 @@ def _first_layer_history(layered) -> list[float] | None:
 def evaluate(env, layered, n_runs: int, policy=None) -> tuple[np.ndarray, np.ndarray]:
     """The scoring protocol: ``n_runs`` runs of the trajectory from the home pose.
 
-    Returns measured and true positions, both ``(n_runs, n, 2)``. A compensator's runs execute its
+    Returns measured and true positions, both ``(n_runs, n, 2)``, and the cable tensions of the
+    last run, ``(n, m)``. A compensator's runs execute its
     commands for all targets in order in one rig call (the same commands, order and noise stream
     as stepping the env with zero actions); a learning agent's runs step the env with its policy.
     """
@@ -123,20 +124,22 @@ def evaluate(env, layered, n_runs: int, policy=None) -> tuple[np.ndarray, np.nda
     n = targets.shape[0]
     measured = np.empty((n_runs, n, 2))
     true = np.empty((n_runs, n, 2))
+    tensions = np.empty((n, env.mechanism.m))
     if policy is None:
         commands = env.nominal_commands_mm + env.feedforward_mm
         for r in range(n_runs):
             rig.reset()
             res = rig.execute(commands)
-            measured[r], true[r] = res.measured_mm, res.position_mm
-        return measured, true
+            measured[r], true[r], tensions[:] = res.measured_mm, res.position_mm, res.tensions_N
+        return measured, true, tensions
     for r in range(n_runs):
         obs, _ = layered.reset()
         for k in range(n):
             obs, _, _, _, info = layered.step(policy.act(obs))
             measured[r, k] = info["measured_mm"]
             true[r, k] = info["position_mm"]
-    return measured, true
+            tensions[k] = info["tensions_N"]
+    return measured, true, tensions
 
 
 def run_cell(spec: CellSpec) -> dict:
@@ -160,7 +163,7 @@ def run_cell(spec: CellSpec) -> dict:
         evaluations = _evaluations(layered)
     wall_s = time.perf_counter() - t0
 
-    measured, true = evaluate(env, layered, spec.n_runs, policy)
+    measured, true, tensions = evaluate(env, layered, spec.n_runs, policy)
     targets = env.targets_mm
     bary = measured.mean(axis=0)
     errors = bary - targets
@@ -179,6 +182,7 @@ def run_cell(spec: CellSpec) -> dict:
         "targets_mm": targets.tolist(),
         "barycentre_mm": bary.tolist(),
         "errors_xy_mm": errors.tolist(),
+        "tensions_N": tensions.tolist(),
     }
     history = _first_layer_history(layered)
     if history is not None:

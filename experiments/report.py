@@ -39,7 +39,7 @@ SCALAR_FIELDS = (
     "max_error_mm", "variance_mm2", "measurements", "evaluations", "wall_s",
 )
 #: Array fields of a record (kept out of the CSV).
-ARRAY_FIELDS = ("targets_mm", "barycentre_mm", "errors_xy_mm", "history")
+ARRAY_FIELDS = ("targets_mm", "barycentre_mm", "errors_xy_mm", "history", "tensions_N")
 SUMMARY_METHOD_KEYS = ("atp_mm", "reduction_pct", "measurements", "evaluations", "wall_s")
 
 _SCALAR_TYPES = (str, int, float, bool, type(None))
@@ -367,6 +367,25 @@ def plot_convergence(records, path, *, scenario, trajectory, seed) -> Path | Non
     return save_figure(fig, path)
 
 
+def render_rig(records, path, method, *, scenario, trajectory, seed) -> Path | None:
+    """A frame of the rig (``cdpm_env.render``): the frame, pulleys, cables to the end-effector
+    at the last target, the targets and ``method``'s measured path, saved with its PNG export."""
+    rec = _first(records, method, scenario, trajectory, seed)
+    if rec is None:
+        return None
+    from cdpm_env import render
+    from cdpm_env.scenario import load_scenario
+
+    anchors = load_scenario(scenario).mechanism.anchors_mm
+    path_mm = np.asarray(rec["barycentre_mm"])
+    tensions = np.asarray(rec["tensions_N"])[-1] if "tensions_N" in rec else None
+    frame = render.render_rgb(anchors, path_mm[-1], tensions,
+                              None if tensions is None else tensions <= 0.0,
+                              commanded_path_mm=np.asarray(rec["targets_mm"]),
+                              actual_path_mm=path_mm)
+    return render.save_png(frame, path)
+
+
 def _safe_name(s: Any) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(s))
 
@@ -404,6 +423,10 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
             p = plot_convergence(records, out_dir / f"convergence{tag}_{tt}.png", scenario=scn,
                                  trajectory=traj, seed=seed)
             files += [p] if p else []
+            if best:
+                p = render_rig(records, out_dir / f"rig{tag}_{tt}.png", best, scenario=scn,
+                               trajectory=traj, seed=seed)
+                files += [p] if p else []
     return files
 
 
