@@ -117,3 +117,19 @@ def test_calibrated_li2023_stays_in_the_paper_band():
         assert 0.75 <= ratios[name] <= 1.25, (name, ratios[name])
     for name, side in calibrate_li2023.UNMATCHED.items():
         assert (ratios[name] > 1.25) if side == "above" else (ratios[name] < 0.75), (name, ratios[name])
+
+
+def test_report_rig_frame_uses_the_render_export(tmp_path):
+    from matplotlib import image
+
+    from experiments.report import render_rig
+
+    rec = run_cell(CellSpec(method="geometric", seed=2, n_runs=1))
+    # the last target's tensions are all taut and near the 20 N pretension
+    t = np.asarray(rec["tensions_N"])[-1]
+    assert np.all(t > 5.0) and np.all(t < 60.0)
+    out = render_rig([rec], tmp_path / "rig.png", "geometric", scenario="li2023",
+                     trajectory="line", seed=2)
+    img = image.imread(out)
+    assert img.shape[:2] == (480, 640) or img.shape[:2] == (640, 480)
+    assert img.std() > 0.01  # not a blank frame
