@@ -16,11 +16,11 @@ import sys
 
 from .elastostatic import DEFAULT_FIT, GROUPS, ParameterMap, identify_elastostatic
 from .rigio import (
-    RigIOError,
     atomic_write_text,
     identified_toml_text,
     read_measured_csv,
     read_rig_toml,
+    run_cli,
 )
 
 DEFAULT_NOISE_SIGMA_MM = 0.16
@@ -55,21 +55,15 @@ def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEF
 
 
 def main(argv=None) -> int:
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    try:
+    def work(args) -> str:
         fit = tuple(s.strip() for s in args.fit.split(",") if s.strip())
         ident = calibrate_files(args.rig_toml, args.measured_csv, args.out,
                                 noise_sigma_mm=args.noise_sigma_mm, fit=fit)
-    except (RigIOError, ValueError, OSError) as exc:
-        print(f"calibrate: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"identified {len(ident.x)} parameters from {ident.n_measurements} measurements: "
-          f"rms residual {ident.rms_residual_mm:.4f} mm, condition number "
-          f"{ident.condition_number:.3g}, {len(ident.weak)} weak combination(s) -> {args.out}")
-    return 0
+        return (f"identified {len(ident.x)} parameters from {ident.n_measurements} measurements: "
+                f"rms residual {ident.rms_residual_mm:.4f} mm, condition number "
+                f"{ident.condition_number:.3g}, {len(ident.weak)} weak combination(s) -> {args.out}")
+
+    return run_cli("calibrate", _parser(), argv, work)
 
 
 if __name__ == "__main__":

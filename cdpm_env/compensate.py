@@ -15,7 +15,7 @@ import sys
 
 from .best import TENSION_REFERENCES, compensated_commands
 from .elastostatic import DEFAULT_MIN_TENSION_N
-from .rigio import RigIOError, read_identified_toml, read_trajectory_csv, write_commands_csv
+from .rigio import read_identified_toml, read_trajectory_csv, run_cli, write_commands_csv
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -41,19 +41,13 @@ def compensate_files(identified_toml, trajectory_csv, out, *, min_tension_N=DEFA
 
 
 def main(argv=None) -> int:
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    try:
+    def work(args) -> str:
         cmds = compensate_files(args.identified_toml, args.trajectory_csv, args.out,
                                 min_tension_N=args.min_tension_N,
                                 tension_reference=args.tension_reference)
-    except (RigIOError, ValueError, OSError) as exc:
-        print(f"compensate: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{cmds.shape[0]} compensated commands -> {args.out}")
-    return 0
+        return f"{cmds.shape[0]} compensated commands -> {args.out}"
+
+    return run_cli("compensate", _parser(), argv, work)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,18 @@ import tomllib
 
 GRAVITY_M_S2 = 9.81
 
+def check_table_keys(where: str, table: Any, keys: tuple[str, ...]) -> None:
+    """Raise ``ValueError`` naming the table unless ``table`` is a mapping with exactly ``keys``."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"{where} must be a table, got {type(table).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+    unknown = sorted(set(table) - set(keys))
+    if unknown:
+        raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(keys)}")
+    missing = [k for k in keys if k not in table]
+    if missing:
+        raise ValueError(f"{where} is missing key(s) {missing}")
+
+
 def weight_of(mass_kg: float) -> np.ndarray:
     """Gravity force on a mass, (2,) N, pointing -y."""
     return np.array([0.0, -mass_kg * GRAVITY_M_S2])
@@ -156,14 +168,7 @@ class Mechanism:
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], where: str = "[mechanism]") -> Mechanism:
         """Build from a ``[mechanism]`` table; unknown or missing keys raise ``ValueError``."""
-        if not isinstance(table, Mapping):
-            raise ValueError(f"{where} must be a table, got {type(table).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
-        unknown = sorted(set(table) - set(MECHANISM_KEYS))
-        if unknown:
-            raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(MECHANISM_KEYS)}")
-        missing = [k for k in MECHANISM_KEYS if k not in table]
-        if missing:
-            raise ValueError(f"{where} is missing key(s) {missing}")
+        check_table_keys(where, table, MECHANISM_KEYS)
         try:
             return cls(**{k: table[k] for k in MECHANISM_KEYS})
         except ValueError as exc:

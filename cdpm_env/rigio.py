@@ -25,6 +25,7 @@ import csv
 import io
 import math
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,6 +46,22 @@ class RigIOError(ValueError):
 # --------------------------------------------------------------------------------------------
 # writing
 # --------------------------------------------------------------------------------------------
+def run_cli(name: str, parser, argv, work) -> int:
+    """Run a command-line tool: parse ``argv``, call ``work(args) -> message``; a bad input
+    (:class:`RigIOError`, ``ValueError``, ``OSError``) is printed on stderr with exit code 2."""
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    try:
+        message = work(args)
+    except (RigIOError, ValueError, OSError) as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    print(message)
+    return 0
+
+
 def atomic_write_text(path, text: str) -> None:
     """Write ``text`` to ``path`` atomically (:func:`cdpm_env.fileio.atomic_write`)."""
     atomic_write(path, text)

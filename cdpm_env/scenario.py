@@ -49,7 +49,7 @@ import numpy as np
 import tomllib
 
 from .friction import half_width_mm
-from .mechanism import Mechanism, weight_of
+from .mechanism import Mechanism, check_table_keys, weight_of
 
 TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
 TRUTH_KEYS = (
@@ -100,14 +100,7 @@ def _number(where: str, key: str, value: Any) -> float:
 
 
 def _check_table(where: str, table: Any, keys: tuple[str, ...]) -> dict[str, float]:
-    if not isinstance(table, Mapping):
-        raise ValueError(f"{where} must be a table, got {type(table).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
-    unknown = sorted(set(table) - set(keys))
-    if unknown:
-        raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(keys)}")
-    missing = [k for k in keys if k not in table]
-    if missing:
-        raise ValueError(f"{where} is missing key(s) {missing}")
+    check_table_keys(where, table, keys)
     return {k: _number(where, k, table[k]) for k in keys}
 
 
