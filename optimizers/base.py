@@ -129,28 +129,33 @@ class BudgetedObjective:
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != self.d:
             raise ValueError(f"batch: expected shape (k, {self.d}), got {X.shape}")
-        k = min(X.shape[0], self.remaining)
+        k = min(X.shape[0], self.budget - self.nfev)
         if k <= 0:
             raise BudgetExhausted(f"budget of {self.budget} evaluations exhausted")
-        Xk = np.array(X[:k])  # a private copy: fun may not alter the method's state
-        f = np.asarray(self.fun(Xk), dtype=np.float64)
+        Xk = X[:k].copy()  # a private copy: fun may not alter the method's state
+        f = self.fun(Xk)
+        if not (isinstance(f, np.ndarray) and f.dtype == np.float64):
+            f = np.asarray(f, dtype=np.float64)
         if f.shape != (k,):
             raise ValueError(
                 f"fun: must return shape (k,) = ({k},) for a batch of shape {Xk.shape}, "
                 f"got shape {f.shape}"
             )
-        if not (f > -np.inf).all():  # catches NaN and -inf in one pass
-            nan_rows = np.flatnonzero(~(f > -np.inf))
-            r = int(nan_rows[0])
+        # argmin returns the first NaN if there is one, so one look at the minimum catches
+        # NaN and -inf
+        j = int(f.argmin())
+        fj = f[j]
+        if not fj > -np.inf:
+            bad = np.flatnonzero(~(f > -np.inf))
+            r = int(bad[0])
             raise ValueError(
-                f"fun: returned {'NaN' if np.isnan(f[r]) else '-inf'} at row {r} of the batch (x = {Xk[r].tolist()}); "
-                f"rows with NaN/-inf: {nan_rows.tolist()}"
+                f"fun: returned {'NaN' if np.isnan(f[r]) else '-inf'} at row {r} of the batch "
+                f"(x = {Xk[r].tolist()}); rows with NaN/-inf: {bad.tolist()}"
             )
         self.ncalls += 1
         self.nfev += k
-        j = int(np.argmin(f))
-        if f[j] < self.best_f or self.best_x is None:
-            self.best_f = float(f[j])
+        if fj < self.best_f or self.best_x is None:
+            self.best_f = float(fj)
             self.best_x = Xk[j].copy()
         self._history.append(f.copy())  # values; the best-so-far curve is formed in `history`
         return f
