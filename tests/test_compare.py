@@ -106,7 +106,12 @@ def test_dask_local_cluster_gives_the_process_executor_numbers():
 
 def test_calibrated_li2023_stays_in_the_paper_band():
     """The figures the calibration matches (docs/calibration.md) stay within +-25 % of the paper
-    for the median over 10 seeds; the ones it cannot match stay on their documented side."""
+    for the median over 10 seeds; the ones it cannot match stay on their documented side.
+
+    Reduced: 3 measured runs per cell instead of 10. The seeds are not reduced: the
+    uncompensated figures vary by tens of percent from one rig seed to the next (on seeds 0-4 the
+    static mean before compensation is 1.8x the paper's), so the band holds for the median over
+    the 10 seeds the calibration used, not for fewer."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
