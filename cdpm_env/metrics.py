@@ -166,15 +166,8 @@ def paper_atp(commanded_mm, attained_mm) -> np.ndarray:
     paper's 5.949 / 2.625 / 1.791 / 1.569 / 1.548 mm (why max and not mean: module docstring).
     For repeated runs use :func:`path_accuracy`.
     """
-    c = _array(commanded_mm, "commanded_mm", 2)
     a = _array(attained_mm, "attained_mm", 2)
-    _same_d(c, a, "commanded_mm", "attained_mm")
-    if c.shape[-2] != a.shape[-2]:
-        raise ValueError(
-            f"commanded_mm has m = {c.shape[-2]} path points but attained_mm has "
-            f"m = {a.shape[-2]}"
-        )
-    return path_accuracy(c, a[..., None, :, :])
+    return path_accuracy(commanded_mm, a[..., None, :, :])  # one run: n = 1
 
 
 def mean_error(errors_mm) -> np.ndarray:
