@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from cdpm_env.kinematics import inverse_kinematics, jacobian, solve_forward_kinematics
-from cdpm_env.mechanism import li2023
+from cdpm_env.model.kinematics import inverse_kinematics, jacobian, solve_forward_kinematics
+from cdpm_env.model.mechanism import li2023
 
 
 def best_of(fn, repeats: int) -> float:

@@ -18,9 +18,9 @@ import time
 import numpy as np
 from scipy.optimize import root
 
-from cdpm_env.kinematics import inverse_kinematics
-from cdpm_env.mechanism import li2023
-from cdpm_env.statics import START_STRAIN, solve_equilibrium, trilateration
+from cdpm_env.model.kinematics import inverse_kinematics
+from cdpm_env.model.mechanism import li2023
+from cdpm_env.model.statics import START_STRAIN, solve_equilibrium, trilateration
 
 
 def problem(n: int, seed: int = 0):

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
-from cdpm_env.scenario import load_scenario
+from cdpm_env.sim.scenario import load_scenario
 from experiments.cache import atomic_write
 from experiments.cells import CellSpec, run_cell
 

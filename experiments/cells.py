@@ -4,7 +4,7 @@ A cell is pure: :func:`run_cell` builds the env on the rig of ``seed``, stacks t
 compensator layers, lets them calibrate (their rig measurements are counted), then scores the
 result with the same protocol for every method: ``n_runs`` repeated runs of the trajectory from
 the home pose, measured by the rig's vision sensor, and ISO 9283 AT_p on the barycentres
-(``cdpm_env.metrics.path_accuracy``). The evaluation runs are not counted as measurements.
+(``cdpm_env.task.metrics.path_accuracy``). The evaluation runs are not counted as measurements.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from cdpm_env import metrics
+from cdpm_env.task import metrics
 from cdpm_env.envs.compensation import CompensationEnv
-from cdpm_env.scenario import load_scenario
-from cdpm_env.wrappers import GeometricCompensation, GridIDWCompensation
+from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.compensation.layers import GeometricCompensation, GridIDWCompensation
 from experiments.cache import source_hash
 from experiments.methods import parse_method
 
@@ -81,7 +81,7 @@ def build_env(spec: CellSpec):
             identify_kwargs={} if spec.rcond is None else {"rcond": spec.rcond},
         )
     elif method.base == "best":
-        from cdpm_env.best import ElastostaticCompensation
+        from cdpm_env.compensation.elastostatic_layer import ElastostaticCompensation
 
         layered = ElastostaticCompensation(env, n_points=spec.best_points)
     if method.grid_mm is not None:
@@ -95,7 +95,7 @@ def _evaluations(layered) -> int:
     while hasattr(e, "env"):
         for res in getattr(e, "optimization_results", []) or []:
             total += int(res.nfev)
-        # model-based layers: the least-squares fit's model evaluations (cdpm_env.best)
+        # model-based layers: the least-squares fit's model evaluations (cdpm_env.compensation.elastostatic_layer)
         total += int(getattr(getattr(e, "identification", None), "nfev", 0) or 0)
         e = e.env
     return total
@@ -150,7 +150,7 @@ def run_cell(spec: CellSpec) -> dict:
     policy = None
     evaluations = 0
     if method.kind == "rl":
-        from optimizers.rl import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
+        from cdpm_env.agents.sb3 import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
 
         steps = spec.rl_steps or DEFAULT_STEPS[method.base]
         agent = RLAgent(method.base, **QUICK_CONFIG[method.base])

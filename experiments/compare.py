@@ -3,7 +3,7 @@
 Each cell (one method on one scenario, seed and trajectory) is pure and runs on a
 ``concurrent.futures`` executor (local processes by default, Dask on request); finished cells are
 cached under ``<out>/.cache/`` so an interrupted run resumes where it stopped. The optimiser
-benchmark (:mod:`optimizers.benchmark`, centred and shifted test functions) runs alongside as a
+benchmark (:mod:`experiments.optimizer_benchmark`, centred and shifted test functions) runs alongside as a
 few more cached tasks. Outputs in ``--out`` (default ``results/``): ``results.csv`` (one row per
 cell), ``summary.json``, ``records.json`` (with the arrays), ``report.md`` and PNG plots.
 """
@@ -20,9 +20,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from . import methods as _methods
-from .cache import CellCache, hash_key, source_hash
-from .executor import (
+from experiments import methods as _methods
+from experiments.cache import CellCache, hash_key, source_hash
+from experiments.executor import (
     EXECUTOR_KINDS,
     CellError,
     DaskMissingError,
@@ -42,7 +42,7 @@ DEFAULT_OUT = "results"
 class BenchmarkTask:
     """One optimiser's share of the optimiser benchmark (a cell of its own, cached likewise)."""
 
-    config: Any  # optimizers.benchmark.BenchmarkConfig with a single optimiser
+    config: Any  # experiments.optimizer_benchmark.BenchmarkConfig with a single optimiser
 
     def to_dict(self) -> dict:
         return {"kind": "optimizer_benchmark",
@@ -54,15 +54,15 @@ class BenchmarkTask:
 
 
 def benchmark_tasks(quick: bool) -> list[BenchmarkTask]:
-    from optimizers import benchmark
+    from experiments import optimizer_benchmark as benchmark
 
     cfg = benchmark.QUICK_CONFIG if quick else benchmark.DEFAULT_CONFIG
     return [BenchmarkTask(dataclasses.replace(cfg, optimizers=(o,))) for o in cfg.optimizers]
 
 
 def merge_benchmark(tasks: Sequence[BenchmarkTask], results: Sequence[dict]) -> dict:
-    """``{"config", "records", "summary"}`` as :func:`optimizers.benchmark.run_config` returns."""
-    from optimizers import benchmark
+    """``{"config", "records", "summary"}`` as :func:`experiments.optimizer_benchmark.run_config` returns."""
+    from experiments import optimizer_benchmark as benchmark
 
     records = [r for res in results for r in res["records"]]
     cfg = tasks[0].to_dict()["config"] if tasks else {}
@@ -74,10 +74,10 @@ def merge_benchmark(tasks: Sequence[BenchmarkTask], results: Sequence[dict]) -> 
 def run_task(spec: Any) -> dict:
     """The function every worker runs: a compensation cell or a benchmark task."""
     if isinstance(spec, BenchmarkTask):
-        from optimizers import benchmark
+        from experiments import optimizer_benchmark as benchmark
 
         return {"records": benchmark.run_config(spec.config)["records"]}
-    from .cells import run_cell
+    from experiments.cells import run_cell
 
     return run_cell(spec)
 
@@ -89,7 +89,7 @@ def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequenc
                 trajectories: Sequence[str], quick: bool) -> list:
     """The cell specs (:func:`experiments.cells.build_cells`, which knows the quick configuration
     of each method), ordered scenario > method > seed > trajectory, then the paper's cells."""
-    from . import cells  # imports cdpm_env: only when cells are built, not for --help
+    from experiments import cells  # imports cdpm_env: only when cells are built, not for --help
 
     return list(cells.build_cells(methods=list(methods), scenarios=list(scenarios),
                                   seeds=list(seeds), trajectories=list(trajectories),
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="recompute every cell and write no cache")
     ap.add_argument("--cache-dir", metavar="DIR", help="cell cache (default DIR/.cache)")
     ap.add_argument("--no-benchmark", action="store_true",
-                    help="skip the optimiser benchmark (optimizers.benchmark)")
+                    help="skip the optimiser benchmark (experiments.optimizer_benchmark)")
     ap.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
@@ -214,7 +214,7 @@ def resolve_config(args: argparse.Namespace) -> dict:
 def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
         progress: bool = True, plots: bool = True) -> dict:
     """Run the configuration and write the outputs; returns the summary."""
-    from .report import write_all
+    from experiments.report import write_all
 
     # the task function and class by their importable name, not as __main__.* (python -m):
     # workers (spawned processes, remote Dask workers) import them from experiments.compare
@@ -283,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CellError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    from .report import _fmt
+    from experiments.report import _fmt
 
     lines = [f"wrote {out}/: results.csv, summary.json, report.md, plots"]
     for m, s in summary["methods"].items():

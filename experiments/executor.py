@@ -26,7 +26,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from .cache import CellCache, normalize_record
+from experiments.cache import CellCache, normalize_record
 
 #: Environment variables that make numpy's BLAS, OpenMP and torch single-threaded.
 SINGLE_THREAD_ENV = {

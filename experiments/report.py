@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from . import stats
-from .cache import atomic_write
+from experiments import stats
+from experiments.cache import atomic_write
 
 #: The scalar fields of a record, in CSV column order (extra scalar fields follow, sorted).
 SCALAR_FIELDS = (
@@ -190,7 +190,7 @@ def wilcoxon_md(rows: Sequence[Mapping]) -> str:
 
 
 def benchmark_summary(bench: Mapping) -> dict:
-    """The ``summary`` of :func:`optimizers.benchmark.run_config`'s output (or ``bench`` itself)."""
+    """The ``summary`` of :func:`experiments.optimizer_benchmark.run_config`'s output (or ``bench`` itself)."""
     if "summary" in bench and isinstance(bench["summary"], Mapping):
         out = dict(bench["summary"])
         if "config" in bench:
@@ -368,13 +368,13 @@ def plot_convergence(records, path, *, scenario, trajectory, seed) -> Path | Non
 
 
 def render_rig(records, path, method, *, scenario, trajectory, seed) -> Path | None:
-    """A frame of the rig (``cdpm_env.render``): the frame, pulleys, cables to the end-effector
+    """A frame of the rig (``cdpm_env.sim.render``): the frame, pulleys, cables to the end-effector
     at the last target, the targets and ``method``'s measured path, saved with its PNG export."""
     rec = _first(records, method, scenario, trajectory, seed)
     if rec is None:
         return None
-    from cdpm_env import render
-    from cdpm_env.scenario import load_scenario
+    from cdpm_env.sim import render
+    from cdpm_env.sim.scenario import load_scenario
 
     anchors = load_scenario(scenario).mechanism.anchors_mm
     path_mm = np.asarray(rec["barycentre_mm"])
@@ -487,7 +487,7 @@ def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = N
               benchmark: Mapping | None = None, plots: bool = True, paper: bool = True) -> dict:
     """Write results.csv, records.json, summary.json, the plots and report.md into ``out_dir``.
 
-    Returns the summary. ``benchmark`` is the output of :func:`optimizers.benchmark.run_config`
+    Returns the summary. ``benchmark`` is the output of :func:`experiments.optimizer_benchmark.run_config`
     (or its ``summary``); ``paper`` calls ``experiments.paper.paper_section(records, out_dir)``
     if that exists.
     """

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from .base import (
+from optimizers.base import (
     DEFAULT_BUDGET,
     AskTell,
     AskTellOptimizer,
@@ -22,13 +22,13 @@ from .base import (
     OptimizeResult,
     run_ask_tell,
 )
-from .cmaes import CMAES
-from .de import DifferentialEvolution
-from .issa import ISSA
-from .lsq import LeastSquares
-from .pso import PSO
-from .random_search import RandomSearch
-from .ssa import SSA
+from optimizers.cmaes import CMAES
+from optimizers.de import DifferentialEvolution
+from optimizers.issa import ISSA
+from optimizers.lsq import LeastSquares
+from optimizers.pso import PSO
+from optimizers.random_search import RandomSearch
+from optimizers.ssa import SSA
 
 _REGISTRY: dict[str, Callable[[], object]] = {
     "issa": ISSA,
@@ -39,7 +39,6 @@ _REGISTRY: dict[str, Callable[[], object]] = {
     "pso": PSO,
     "lsq": LeastSquares,
 }
-_REGISTRY.update(__import__("optimizers.rl", fromlist=["FACTORIES"]).FACTORIES)  # ppo, sac, td3
 
 
 def register(name: str, factory: Callable[[], object]) -> None:

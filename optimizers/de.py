@@ -15,7 +15,7 @@ import math
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from .base import BudgetExhausted, Optimizer
+from optimizers.base import BudgetExhausted, Optimizer
 
 
 class DifferentialEvolution(Optimizer):

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ssa import SSA, SSAState
+from optimizers.ssa import SSA, SSAState
 
 
 def dynamic_weight(t, T, q, omega_max=0.9, omega_min=0.4):

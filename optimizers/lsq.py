@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from .base import BudgetExhausted, Optimizer
+from optimizers.base import BudgetExhausted, Optimizer
 
 
 class LeastSquares(Optimizer):

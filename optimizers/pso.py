@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer
 
 
 class PSOState(AskTell):

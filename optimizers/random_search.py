@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer
 
 
 class RandomSearchState(AskTell):

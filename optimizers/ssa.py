@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer
 
 _EXP_CAP = 700.0
 

@@ -1,4 +1,4 @@
-"""The pymunk fidelity (cdpm_env.dynamics): rest = quasi-static equilibrium, conservation,
+"""The pymunk fidelity (cdpm_env.sim.dynamics): rest = quasi-static equilibrium, conservation,
 friction hysteresis, determinism and pickling. Every expected number is computed here
 independently (scipy root of the force balance, a scalar symmetric solve, the play recurrence
 written out), not with the simulator's own helpers."""
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq, root
 
-from cdpm_env.dynamics import DynamicSimulator
-from cdpm_env.mechanism import GRAVITY_M_S2, li2023
+from cdpm_env.sim.dynamics import DynamicSimulator
+from cdpm_env.model.mechanism import GRAVITY_M_S2, li2023
 
 MECH = li2023()
 MASS = MECH.mass_kg
@@ -96,7 +96,7 @@ def test_rest_equals_equilibrium_at_20_random_points():
 
 
 def test_rest_equals_statics_solve_equilibrium():
-    statics = pytest.importorskip("cdpm_env.statics")
+    statics = pytest.importorskip("cdpm_env.model.statics")
     truth = make_truth(seed=11)
     sim = DynamicSimulator(truth, MASS)
     rng = np.random.default_rng(2)
@@ -196,7 +196,7 @@ def test_friction_hysteresis_two_directions(friction):
 
 
 def test_friction_matches_friction_module():
-    friction = pytest.importorskip("cdpm_env.friction")
+    friction = pytest.importorskip("cdpm_env.model.friction")
     truth = make_truth(seed=5, friction=2.0, drive=1500.0)
     b = truth.friction_N * truth.drive_segment_mm / truth.EA_N
     home = nominal_commands([0.0, 0.0])[0]
@@ -220,7 +220,7 @@ def test_friction_matches_friction_module():
 
 
 def test_pulley_radius_geometry_and_rest():
-    cables = pytest.importorskip("cdpm_env.cables")
+    cables = pytest.importorskip("cdpm_env.model.cables")
     truth = make_truth(seed=9, radius=25.0)
     sim = DynamicSimulator(truth, MASS)
     rng = np.random.default_rng(4)
@@ -324,9 +324,9 @@ def test_bad_inputs_raise():
 
 
 def test_with_scenario_truth():
-    scenario = pytest.importorskip("cdpm_env.scenario")
+    scenario = pytest.importorskip("cdpm_env.sim.scenario")
     # the shipped file by path (independent of how the package was installed)
-    sc = scenario.load_scenario(Path(scenario.__file__).parent / "scenarios" / "li2023.toml")
+    sc = scenario.load_scenario(scenario.scenario_dir() / "li2023.toml")
     truth = scenario.draw_truth(sc, np.random.default_rng(0))
     sim = DynamicSimulator(truth, sc.mechanism.mass_kg)
     rng = np.random.default_rng(1)
@@ -334,7 +334,7 @@ def test_with_scenario_truth():
     res = sim.settle(nominal_commands(P), tol_mm=1e-4)
     assert res.settled.all()
     assert res.settle_time_s.max() < 0.6  # the shipped damping
-    statics = pytest.importorskip("cdpm_env.statics")
+    statics = pytest.importorskip("cdpm_env.model.statics")
     eq = statics.solve_equilibrium(truth.anchors_mm, res.free_length_mm, truth.EA_N, truth.weight_N,
                                    truth.pulley_radius_mm)
     assert np.hypot(*(res.position_mm - eq.position_mm).T).max() < 0.01

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from cdpm_env import trajectories
-from cdpm_env.elastostatic import ElastostaticModel, identify_elastostatic
-from cdpm_env.friction import play_operator
-from cdpm_env.planning import nominal_commands, plan_measurements
-from cdpm_env.rig import Rig
-from cdpm_env.scenario import load_scenario
+from cdpm_env.task import targets
+from cdpm_env.identify.elastostatic import ElastostaticModel, identify_elastostatic
+from cdpm_env.model.friction import play_operator
+from cdpm_env.identify.planning import nominal_commands, plan_measurements
+from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.scenario import load_scenario
 
 
 def _noise_free():
@@ -17,7 +17,7 @@ def _noise_free():
 
 
 def _zigzag():
-    line = trajectories.line_p2p3(20)
+    line = targets.line_p2p3(20)
     return np.vstack([line, line[::-1], [[100.0, 50.0], [-150.0, -120.0], [100.0, 50.0]],
                       [[100.0, 50.0]], line[::3]])
 
@@ -25,7 +25,7 @@ def _zigzag():
 def test_predict_is_the_rig_and_sensitivity_matches_finite_differences():
     rig = Rig(_noise_free(), 3)
     model = ElastostaticModel.from_truth(rig.mechanism, rig.truth)
-    c = nominal_commands(rig.mechanism, trajectories.static_points(30, seed=1))
+    c = nominal_commands(rig.mechanism, targets.static_points(30, seed=1))
     rig.reset()
     res = rig.execute(c)
     np.testing.assert_array_equal(model.predict(c), res.position_mm)

@@ -17,9 +17,9 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import cdpm_env
 from cdpm_env.envs.compensation import CompensationEnv, make_compensation_env
-from cdpm_env.rig import Rig
-from cdpm_env.scenario import load_scenario
-from cdpm_env.trajectories import circle, line_p2p3
+from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.task.targets import circle, line_p2p3
 
 QS_ID = "cdpm_env/Compensation-v0"
 DYN_ID = "cdpm_env/CompensationDynamic-v0"

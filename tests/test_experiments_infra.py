@@ -273,7 +273,7 @@ def fake_paper(monkeypatch):
 
 
 def test_report_files_columns_and_public_schema(tmp_path, fake_paper):
-    from optimizers import benchmark
+    from experiments import optimizer_benchmark as benchmark
 
     cfg = benchmark.BenchmarkConfig(("random",), ("sphere",), (2,), 60, (1, 2))
     bench = benchmark.run_config(cfg)
@@ -362,7 +362,7 @@ def test_cli_configuration():
 
 
 def test_benchmark_tasks_merge_like_run_config():
-    from optimizers import benchmark
+    from experiments import optimizer_benchmark as benchmark
 
     cfg = benchmark.BenchmarkConfig(("random", "de"), ("sphere",), (2,), 60, (1, 2))
     tasks = [compare.BenchmarkTask(dataclasses.replace(cfg, optimizers=(o,)))

@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cdpm_env.identification import (
+from cdpm_env.identify.rigid import (
     RigidModel,
     identify_rigid,
     retained_covariance,
     rigid_model_jacobian,
     stacked_error_jacobian,
 )
-from cdpm_env.kinematics import error_jacobian, inverse_kinematics
-from cdpm_env.mechanism import Mechanism, li2023
-from cdpm_env.trajectories import static_points
+from cdpm_env.model.kinematics import error_jacobian, inverse_kinematics
+from cdpm_env.model.mechanism import Mechanism, li2023
+from cdpm_env.task.targets import static_points
 
 MECH = li2023()
 P50 = static_points(50, seed=0)

@@ -1,10 +1,10 @@
-"""Inverse-distance weighting in cable-length space (Eq. 26-29): cdpm_env.idw."""
+"""Inverse-distance weighting in cable-length space (Eq. 26-29): cdpm_env.compensation.idw."""
 
 import numpy as np
 import pytest
 
-from cdpm_env.idw import CableSpaceIDW, idw_weights
-from cdpm_env.trajectories import line_p2p3, unique_vertices
+from cdpm_env.compensation.idw import CableSpaceIDW, idw_weights
+from cdpm_env.task.targets import line_p2p3, unique_vertices
 
 ANCHORS = np.array([[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]])
 

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cdpm_env.kinematics import (
+from cdpm_env.model.kinematics import (
     ForwardKinematicsError,
     error_jacobian,
     exit_point_jacobian,
@@ -16,7 +16,7 @@ from cdpm_env.kinematics import (
     pseudo_inverse,
     solve_forward_kinematics,
 )
-from cdpm_env.mechanism import li2023
+from cdpm_env.model.mechanism import li2023
 
 ANCHORS = li2023().anchors_mm
 

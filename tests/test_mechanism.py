@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cdpm_env.mechanism import Mechanism, li2023
+from cdpm_env.model.mechanism import Mechanism, li2023
 
 GOOD = {
     "anchors_mm": [[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]],

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cdpm_env.metrics import (
+from cdpm_env.task.metrics import (
     error_statistics,
     mean_error,
     paper_atp,

@@ -33,8 +33,7 @@ class Counting:
 
 
 def test_registry():
-    # the batch optimisers, plus the Stable-Baselines3 agents (which train on the env instead)
-    assert optimizers.available() == sorted([*NAMES, "ppo", "sac", "td3"])
+    assert optimizers.available() == sorted(NAMES)
     for name in NAMES:
         opt = optimizers.get(name)
         assert opt.name == name and callable(opt.minimize)

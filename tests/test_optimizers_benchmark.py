@@ -1,9 +1,9 @@
-"""optimizers.benchmark: problems, records, summary statistics and the centre-bias ratio."""
+"""experiments.optimizer_benchmark: problems, records, summary statistics and the centre-bias ratio."""
 
 import numpy as np
 import pytest
 
-from optimizers import benchmark as bm
+from experiments import optimizer_benchmark as bm
 
 
 def test_problems_have_optimum_zero_where_stated():

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from cdpm_env.elastostatic import ElastostaticPrior
-from cdpm_env.mechanism import li2023
-from cdpm_env.planning import (
+from cdpm_env.identify.elastostatic import ElastostaticPrior
+from cdpm_env.model.mechanism import li2023
+from cdpm_env.identify.planning import (
     candidate_grid,
     compare_with_random,
     nominal_commands,

@@ -1,4 +1,4 @@
-"""cdpm_env.render: frame shape/dtype, pixel positions from the world->pixel transform, tension
+"""cdpm_env.sim.render: frame shape/dtype, pixel positions from the world->pixel transform, tension
 colours, and the atomic PNG writer."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import zlib
 import numpy as np
 import pytest
 
-from cdpm_env import render
-from cdpm_env.render import render_rgb, save_png, world_to_pixel
+from cdpm_env.sim import render
+from cdpm_env.sim.render import render_rgb, save_png, world_to_pixel
 
 ANCHORS = np.array([[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]])
 BOUNDS = (-800.0, 800.0, -1100.0, 1100.0)

@@ -5,10 +5,10 @@ import pickle
 import numpy as np
 import pytest
 
-from cdpm_env.kinematics import inverse_kinematics
-from cdpm_env.rig import Rig, RigFault, RigResult
-from cdpm_env.scenario import load_scenario
-from cdpm_env.trajectories import line_p2p3, static_points
+from cdpm_env.model.kinematics import inverse_kinematics
+from cdpm_env.sim.rig import Rig, RigFault, RigResult
+from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.task.targets import line_p2p3, static_points
 
 LI = load_scenario("li2023")
 

@@ -14,7 +14,7 @@ from stable_baselines3.common.env_checker import check_env
 import cdpm_env  # noqa: F401  (registers the ids)
 import optimizers
 from cdpm_env.envs.compensation import CompensationEnv
-from optimizers.rl import (
+from cdpm_env.agents.sb3 import (
     ALGOS,
     DEFAULT_STEPS,
     QUICK_CONFIG,
@@ -155,20 +155,21 @@ def test_tiny_ppo_beats_zero_action_on_geometric_only():
 # -------------------------------------------------------------------- registry, errors
 
 
-def test_registry_entries_refuse_batch_objectives():
+def test_agents_have_their_own_registry():
+    import cdpm_env.agents as agents
+
+    assert agents.available() == sorted(ALGOS)
+    assert not set(ALGOS) & set(optimizers.available())
     for algo in ALGOS:
-        opt = optimizers.get(algo)
-        assert opt.name == algo
-        with pytest.raises(TypeError, match=r"RLAgent.*agent.train\(env"):
-            opt.minimize(lambda X: np.sum(X**2, axis=1), [[-1.0, 1.0]], 10, seed=0)
-        agent = opt.agent()
+        agent = agents.get(algo)
         assert isinstance(agent, RLAgent) and agent.hyper == QUICK_CONFIG[algo]
+    with pytest.raises(KeyError, match="available: ppo, sac, td3"):
+        agents.get("dqn")
 
 
-def test_import_optimizers_does_not_import_sb3_or_torch():
-    code = ("import sys, optimizers; optimizers.get('ppo'); "
-            "print(sorted(m for m in ('torch', 'stable_baselines3', 'gymnasium') "
-            "if m in sys.modules))")
+def test_import_agents_does_not_import_sb3_or_torch():
+    code = ("import sys, optimizers, cdpm_env.agents as a; a.get('ppo'); "
+            "print(sorted(m for m in ('torch', 'stable_baselines3') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 

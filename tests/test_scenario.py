@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import tomllib
 
-from cdpm_env.scenario import (
+from cdpm_env.sim.scenario import (
     TRUTH_KEYS,
     RigTruth,
     Scenario,
@@ -108,7 +108,7 @@ def test_unknown_key_raises_naming_it(table):
 
 def test_design_md_schema_loads_with_defaults_for_the_added_keys():
     """A TOML exactly as DESIGN.md's public surface shows it (no drive_segment_mm, no damping)."""
-    from cdpm_env.scenario import TRUTH_DEFAULTS
+    from cdpm_env.sim.scenario import TRUTH_DEFAULTS
 
     d = copy.deepcopy(li2023_mapping())
     for key in TRUTH_DEFAULTS:

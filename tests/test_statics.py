@@ -6,11 +6,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
 
-from cdpm_env.cables import PulleyLayout, cable_geometry
-from cdpm_env.friction import PlayState, half_width_mm, play_operator
-from cdpm_env.kinematics import inverse_kinematics
-from cdpm_env.mechanism import GRAVITY_M_S2, li2023
-from cdpm_env.statics import solve_equilibrium, trilateration
+from cdpm_env.model.cables import PulleyLayout, cable_geometry
+from cdpm_env.model.friction import PlayState, half_width_mm, play_operator
+from cdpm_env.model.kinematics import inverse_kinematics
+from cdpm_env.model.mechanism import GRAVITY_M_S2, li2023
+from cdpm_env.model.statics import solve_equilibrium, trilateration
 
 MECH = li2023()
 W = MECH.weight_N

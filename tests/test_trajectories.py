@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cdpm_env.trajectories import (
+from cdpm_env.task.targets import (
     cell_vertices,
     circle,
     circle_times_s,

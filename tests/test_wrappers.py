@@ -7,12 +7,12 @@ import pytest
 from gymnasium.utils import seeding
 
 from cdpm_env.envs.compensation import CompensationEnv
-from cdpm_env.identification import identify_rigid
-from cdpm_env.kinematics import inverse_kinematics
-from cdpm_env.rig import Rig
-from cdpm_env.scenario import load_scenario
-from cdpm_env.trajectories import line_p2p3, static_points, unique_vertices
-from cdpm_env.wrappers import (
+from cdpm_env.identify.rigid import identify_rigid
+from cdpm_env.model.kinematics import inverse_kinematics
+from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.task.targets import line_p2p3, static_points, unique_vertices
+from cdpm_env.compensation.layers import (
     CorrectionProblem,
     GeometricCompensation,
     GridIDWCompensation,

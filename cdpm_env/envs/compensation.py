@@ -21,9 +21,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from cdpm_env import kinematics, trajectories
-from cdpm_env.rig import Rig
-from cdpm_env.scenario import load_scenario
+from cdpm_env.model import kinematics
+from cdpm_env.task import targets
+from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.scenario import load_scenario
 
 OBS_ERROR_SCALE_MM = 10.0
 OBS_ERROR_BOUND = 100.0
@@ -35,10 +36,10 @@ def resolve_trajectory(trajectory: Any, static_seed: int = 0) -> np.ndarray:
     the workspace, as the paper's Section 4.3) or an ``(n, 2)`` array."""
     if isinstance(trajectory, str):
         if trajectory == "static":
-            return trajectories.static_points(50, seed=static_seed)
+            return targets.static_points(50, seed=static_seed)
         if trajectory == "workspace":
-            return trajectories.workspace_points(50, seed=static_seed)
-        return trajectories.named(trajectory)
+            return targets.workspace_points(50, seed=static_seed)
+        return targets.named(trajectory)
     pts = np.array(trajectory, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
         raise ValueError(f"trajectory must be a name or an (n, 2) array, got shape {pts.shape}")
@@ -203,7 +204,7 @@ class CompensationEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from cdpm_env import render
+        from cdpm_env.sim import render
 
         res = self._last_result
         if res is None:

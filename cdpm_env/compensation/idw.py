@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpm_env import kinematics, trajectories
+from cdpm_env.model import kinematics
+from cdpm_env.task import targets
 
 
 def idw_weights(distances: np.ndarray, power: float = 1.0) -> np.ndarray:
@@ -85,8 +86,8 @@ class CableSpaceIDW:
 
     def _vertex_index(self, points_mm: np.ndarray) -> np.ndarray:
         """(n, 4) indices into ``vertices_mm`` of the 4 vertices of each point's cell."""
-        cells = trajectories.grid_cells(points_mm, self.grid_mm)
-        corners = trajectories.cell_vertices(cells, self.grid_mm)  # (n, 4, 2)
+        cells = targets.grid_cells(points_mm, self.grid_mm)
+        corners = targets.cell_vertices(cells, self.grid_mm)  # (n, 4, 2)
         known = _grid_keys(self.vertices_mm, self.grid_mm)
         order = np.argsort(known)
         wanted = _grid_keys(corners.reshape(-1, 2), self.grid_mm)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .fileio import atomic_write
+from cdpm_env.fileio import atomic_write
 
 BACKGROUND = (255, 255, 255)
 FRAME_COLOR = (60, 60, 60)

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cables import PulleyLayout, _geometry
+from cdpm_env.model.cables import PulleyLayout, _geometry
 
 EPS = np.finfo(np.float64).eps
 REG_LENGTH_MM = 200.0
@@ -234,7 +234,7 @@ def solve_equilibrium(
     free_length_mm : (n, m) unstretched effector-side lengths l0 (> 0), mm.
     EA_N : (m,) axial stiffness of each cable, N (or a scalar).
     weight_N : (2,) gravity force on the end-effector, N.
-    pulley_radius_mm : pulley radius (see :mod:`cdpm_env.cables`).
+    pulley_radius_mm : pulley radius (see :mod:`cdpm_env.model.cables`).
     P0 : optional (n, 2) or (2,) start; default the trilateration of ``free_length_mm``.
     tol_N : residual force tolerance, N.
     """

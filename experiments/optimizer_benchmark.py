@@ -17,7 +17,7 @@ The unit of work is a :class:`Problem`; any extra problem (the env's cable-lengt
 problems, in centred and shifted coordinates ``y = x - o``) can be passed to :func:`run_benchmark`.
 ``lsq`` runs only on problems that carry ``residuals``.
 
-``python -m optimizers.benchmark [--quick] [--out FILE.json]`` runs :data:`DEFAULT_CONFIG`
+``python -m experiments.optimizer_benchmark [--quick] [--out FILE.json]`` runs :data:`DEFAULT_CONFIG`
 (15 seeds) or :data:`QUICK_CONFIG` and prints the summary.
 """
 
@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import get
+from optimizers import get
 
 #: Floor of the medians in the centre-bias ratio.
 RATIO_FLOOR = 1e-12
@@ -216,14 +216,14 @@ def compensation_problems(n_targets: int = 5, rig_seed: int = 0, scenario: str =
     """The env's per-point cable-length problems (Eq. 21-25), as they are and shifted.
 
     A rig of ``scenario`` (truth seed ``rig_seed``) is identified from its 50 static points
-    (:class:`cdpm_env.wrappers.GeometricCompensation`), then ``n_targets`` targets spread along
-    the line P2P3 give one problem each (:class:`cdpm_env.wrappers.CorrectionProblem`, optimum
+    (:class:`cdpm_env.compensation.layers.GeometricCompensation`), then ``n_targets`` targets spread along
+    the line P2P3 give one problem each (:class:`cdpm_env.compensation.layers.CorrectionProblem`, optimum
     Phi = 0 at dl'' = J e0, a few mm from the origin). The shifted twin optimises y = dl'' - o with
     o uniform in +-``shift_fraction`` x the bound (``default_rng([rig_seed, k])``), so its optimum
     sits well away from the origin. Imports ``cdpm_env`` lazily.
     """
     from cdpm_env.envs.compensation import CompensationEnv
-    from cdpm_env.wrappers import GeometricCompensation
+    from cdpm_env.compensation.layers import GeometricCompensation
 
     env = GeometricCompensation(CompensationEnv(scenario=scenario, trajectory="line",
                                                 rig_seed=rig_seed))

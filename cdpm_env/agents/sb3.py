@@ -5,16 +5,18 @@ the env's ``rig_seed``), with a budget of **environment steps** (every step is o
 measurement). The trained deterministic policy then gives the correction for each target::
 
     from cdpm_env.envs import CompensationEnv
-    from optimizers.rl import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
+    from cdpm_env.agents.sb3 import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
 
     env = CompensationEnv(scenario="li2023", trajectory="line", rig_seed=0)
     agent = RLAgent("ppo", **QUICK_CONFIG["ppo"])
     result = agent.train(env, total_timesteps=DEFAULT_STEPS["ppo"], seed=0)
     actions, infos = agent.corrections(env, seed=0)   # (n_targets, m) float32 in [-1, 1]
 
-``optimizers.get("ppo" | "sac" | "td3")`` returns an :class:`RLMinimizer`, whose ``minimize`` raises
-``TypeError`` pointing here (see its docstring). ``import optimizers`` does not import
-stable_baselines3 or torch: they are imported when an agent is trained.
+The agents are not black-box optimisers and are not in ``optimizers``' registry; they have their
+own, :func:`cdpm_env.agents.get` (an :class:`RLAgent` with the quick configuration) and
+:func:`cdpm_env.agents.available`, with the same conventions: a caller-given int seed, a budget
+(here env steps) and a result with a best-so-far history. ``import cdpm_env.agents`` does not
+import stable_baselines3 or torch: they are imported when an agent is trained.
 
 Seeds. ``train(..., seed=s)`` passes ``s`` to SB3 (``seed=s``), which seeds the env's first
 ``reset`` and the action space, and **seeds the global RNGs of ``random``, ``numpy.random`` and
@@ -33,7 +35,6 @@ import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -395,40 +396,5 @@ def _env_config(env) -> dict[str, Any] | None:
             "control_period_s": base.control_period_s}
 
 
-# ------------------------------------------------------------------- optimizer registry
-
-
-class RLMinimizer:
-    """Registry entry of ``"ppo"``, ``"sac"`` and ``"td3"`` (``optimizers.get("ppo")``).
-
-    An RL agent does not minimise a batch objective ``fun(X) -> (k,)``: it learns from an env's
-    rewards, step by step. ``minimize`` therefore always raises ``TypeError`` saying so; use
-    :meth:`agent` (an :class:`RLAgent` with the quick configuration, or given hyperparameters) and
-    ``RLAgent.train(env, total_timesteps, seed)``.
-    """
-
-    def __init__(self, algo: str) -> None:
-        self.name = _check_algo(algo)
-
-    def __repr__(self) -> str:
-        return f"<optimizer {self.name!r} (reinforcement learning)>"
-
-    def agent(self, **hyper: Any) -> RLAgent:
-        """``RLAgent(name, **hyper)``; without ``hyper``, the quick configuration."""
-        return RLAgent(self.name, **(hyper or QUICK_CONFIG[self.name]))
-
-    def minimize(self, fun: Callable | None = None, bounds=None, budget=None, seed=0, **options):
-        raise TypeError(
-            f"{self.name!r} is a reinforcement-learning agent: it does not minimise a batch "
-            f"objective fun(X). Train it on the env instead: "
-            f"agent = optimizers.get({self.name!r}).agent() (or optimizers.rl.RLAgent("
-            f"{self.name!r}, **hyper)), then agent.train(env, total_timesteps, seed) and "
-            f"agent.corrections(env); its budget is env steps, not evaluations."
-        )
-
-
-#: ``name -> factory`` for the optimizer registry (``optimizers/__init__.py``).
-FACTORIES: dict[str, Callable[[], RLMinimizer]] = {a: partial(RLMinimizer, a) for a in ALGOS}
-
-__all__ = ["ALGOS", "DEFAULT_STEPS", "FACTORIES", "QUICK_CONFIG", "TINY_CONFIG", "Corrections",
-           "RLAgent", "RLMinimizer", "TrainResult"]
+__all__ = ["ALGOS", "DEFAULT_STEPS", "QUICK_CONFIG", "TINY_CONFIG", "Corrections", "RLAgent",
+           "TrainResult"]

@@ -3,7 +3,7 @@
 The *rigid model* is the paper's kinematic model with geometric errors (Eq. 13): exit points
 ``a_i + da_i`` and cable zero-length errors ``dl_i``, so that a cable commanded to the geometric
 length ``l_i`` is really ``l_i + dl_i`` long and the end-effector sits where the m cable lengths are
-met in least squares. The parameter vector follows :func:`cdpm_env.kinematics.error_jacobian`:
+met in least squares. The parameter vector follows :func:`cdpm_env.model.kinematics.error_jacobian`:
 ``dp = [da_1x, da_1y, ..., da_mx, da_my, dl_1, ..., dl_m]`` (3m,), with ``dP = J_m dp`` (Eq. 18).
 
 :func:`identify_rigid` fits ``dp`` to measured positions by Gauss-Newton: at every iteration it
@@ -15,7 +15,7 @@ Weak directions
 For the paper's rig (anchors at the corners of a 1500 x 2100 mm frame) and 50 points uniform in
 the 520 mm test square the stacked J_m (100 x 12) has full rank 12, but its condition number is
 about 1.3e3 - 2e3 (seed dependent; 1325, 2048, 1746 for seeds 0, 1, 2 of
-:func:`cdpm_env.trajectories.static_points`), as the paper says. There is no exactly null direction
+:func:`cdpm_env.task.targets.static_points`), as the paper says. There is no exactly null direction
 in the nonlinear problem: the camera fixes the world frame, so a common shift of the anchors moves
 the measured points one for one (the two *strongest* directions, s ~ sqrt(N)), and the circles
 ``||a_i - P|| = const`` determine every a_i once P covers an area. The singular values fall into
@@ -55,13 +55,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import (
+from cdpm_env.model.kinematics import (
     error_jacobian,
     forward_kinematics,
     inverse_kinematics,
     solve_forward_kinematics,
 )
-from .mechanism import Mechanism, validate_anchors
+from cdpm_env.model.mechanism import Mechanism, validate_anchors
 
 METHODS = ("tsvd", "lm")
 LINEARISATIONS = ("exact", "eq19")
@@ -128,7 +128,7 @@ class RigidModel:
     def predict(self, lengths_mm: np.ndarray, P0_mm: np.ndarray | None = None) -> np.ndarray:
         """Positions ``(n, 2)`` the model reaches for commanded geometric lengths ``(n, m)``: forward
         kinematics of ``a + da`` with lengths ``l + dl`` (Eq. 13). Raises
-        :class:`~cdpm_env.kinematics.ForwardKinematicsError` for a row outside the workspace."""
+        :class:`~cdpm_env.model.kinematics.ForwardKinematicsError` for a row outside the workspace."""
         lengths = _lengths(lengths_mm, self.m)
         return forward_kinematics(self.anchors_mm, lengths + self.zero_length_mm, P0_mm)
 
@@ -270,7 +270,7 @@ def identify_rigid(
         mm.
     linearisation : ``"exact"`` (default) uses :func:`rigid_model_jacobian`, the exact derivative of
         the least-squares forward kinematics, which equals Eq. 19 where the model's m lengths are
-        consistent; ``"eq19"`` uses the paper's J_m (:func:`cdpm_env.kinematics.error_jacobian`)
+        consistent; ``"eq19"`` uses the paper's J_m (:func:`cdpm_env.model.kinematics.error_jacobian`)
         as is. For m = 4 the model's lengths generally do not meet in one point (the redundant
         cables disagree by ~ mm), and with Eq. 19 Gauss-Newton then converges only linearly
         (noise-free, 3 mm errors: 7 steps to 1e-11 mm, vs. 4 with "exact").

@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import tomllib
 
-from .elastostatic import ElastostaticIdentification, ElastostaticModel
-from .fileio import atomic_write
-from .mechanism import MECHANISM_KEYS, Mechanism
-from .planning import nominal_commands
-from .scenario import toml_value
+from cdpm_env.identify.elastostatic import ElastostaticIdentification, ElastostaticModel
+from cdpm_env.fileio import atomic_write
+from cdpm_env.model.mechanism import MECHANISM_KEYS, Mechanism
+from cdpm_env.identify.planning import nominal_commands
+from cdpm_env.sim.scenario import toml_value
 
 
 class RigIOError(ValueError):
@@ -99,7 +99,7 @@ def write_commands_csv(path, targets_mm, commands_mm) -> None:
 def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification) -> str:
     """The identified TOML: [mechanism] as given, [identified], [uncertainty], [identifiability]."""
     mdl = ident.model
-    out = "# written by python -m cdpm_env.calibrate (cdpm_env.rigio)\n"
+    out = "# written by python -m cdpm_env.calibrate (cdpm_env.cli.rigfiles)\n"
     out += f"name = {toml_value(rig.name)}\n"
     out += _table("mechanism", rig.mechanism.to_mapping())
     out += _table(
@@ -218,7 +218,7 @@ def read_identified_toml(path) -> tuple[ElastostaticModel, RigFile]:
     data = rig.data
     if not isinstance(data.get("identified"), dict):
         raise RigIOError(f"{path}: no [identified] table (write it with python -m "
-                         "cdpm_env.calibrate)")
+                         "cdpm_env.cli.calibrate)")
     t = data["identified"]
     m = rig.mechanism.m
     need = ("anchors_mm", "zero_length_mm", "EA_N", "friction_half_width_mm")

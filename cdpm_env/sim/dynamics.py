@@ -8,8 +8,8 @@ One pymunk ``Body`` of the end-effector's mass hangs from m tension-only visco-e
 - free length ``l0_i = c_i + dl_i + delta_i`` with the pulley friction ``delta_i`` the play operator
   of the rig contract, applied to the *commanded* drive length at every 1 ms substep, so that l0
   follows a ramped command continuously;
-- the pulley radius through the layout of :mod:`cdpm_env.cables` (``PulleyLayout``), evaluated by a
-  scalar transcription of :func:`cdpm_env.cables.cable_geometry` (tested equal to it), for speed;
+- the pulley radius through the layout of :mod:`cdpm_env.model.cables` (``PulleyLayout``), evaluated by a
+  scalar transcription of :func:`cdpm_env.model.cables.cable_geometry` (tested equal to it), for speed;
 - gravity on the body.
 
 Units at the pymunk boundary: pymunk has none. This module uses **mm, kg, s** there, so a pymunk
@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import pymunk
 
-from cdpm_env.mechanism import GRAVITY_M_S2, weight_of
+from cdpm_env.model.mechanism import GRAVITY_M_S2, weight_of
 
 #: newtons to pymunk force units (kg*mm/s^2)
 N_TO_PYMUNK = 1000.0
@@ -110,7 +110,7 @@ class CableForces:
         self.cb = float(body_damping_N_s_per_mm)
         self.radius = float(pulley_radius_mm)
         if self.radius != 0.0:
-            from cdpm_env.cables import PulleyLayout
+            from cdpm_env.model.cables import PulleyLayout
 
             lay = PulleyLayout.build(a, self.radius)
             self.cx = [float(v) for v in lay.centres_mm[:, 0]]
@@ -129,7 +129,7 @@ class CableForces:
     def geometry(self, px: float, py: float) -> tuple[list, list, list, list]:
         """lambda_i, u_i (x and y components) and tangent length t_i at P, as Python lists.
 
-        The scalar form of :func:`cdpm_env.cables.cable_geometry` (same formulas, same pulley
+        The scalar form of :func:`cdpm_env.model.cables.cable_geometry` (same formulas, same pulley
         layout; tests check the agreement), written out per cable because a numpy call per 1 ms
         substep would cost more than the whole pymunk step."""
         lam, ux, uy = [], [], []
@@ -229,7 +229,7 @@ def _play_step(delta: list, last: list, command: list, half_width: list) -> None
 class DynamicSimulator:
     """pymunk rig: one body of ``mass_kg`` on the cables of ``truth``, substeps of ``dt_s``.
 
-    ``truth`` is a :class:`cdpm_env.scenario.RigTruth` or any object with ``anchors_mm (m, 2)``,
+    ``truth`` is a :class:`cdpm_env.sim.scenario.RigTruth` or any object with ``anchors_mm (m, 2)``,
     ``zero_length_mm (m,)``, ``EA_N (m,)``, ``friction_N (m,)``, ``drive_segment_mm``,
     ``pulley_radius_mm`` and ``damping_N_s_per_mm`` (the last three optional: 0, 0 and
     :data:`DEFAULT_DAMPING_N_S_PER_MM`). ``damping_N_s_per_mm`` overrides the truth's cable
@@ -326,7 +326,7 @@ class DynamicSimulator:
     ) -> None:
         """Place the body at ``position_mm`` with ``velocity_mm_s``; set the pulley friction.
 
-        ``friction_state``: None (delta = 0), a :class:`cdpm_env.friction.PlayState`, a mapping
+        ``friction_state``: None (delta = 0), a :class:`cdpm_env.model.friction.PlayState`, a mapping
         with ``delta_mm`` and ``last_command_mm``, a ``(delta, last_command)`` pair, or a bare
         delta (m,).
         ``command_mm`` (m,): the drive lengths held now (their free lengths act at once). Without
@@ -374,9 +374,9 @@ class DynamicSimulator:
 
     @property
     def friction_state(self):
-        """The pulley state as a :class:`cdpm_env.friction.PlayState` (delta_mm, last_command_mm;
+        """The pulley state as a :class:`cdpm_env.model.friction.PlayState` (delta_mm, last_command_mm;
         the last command is NaN before the first command), accepted back by :meth:`reset`."""
-        from cdpm_env.friction import PlayState
+        from cdpm_env.model.friction import PlayState
 
         last = [math.nan] * self.m if self._last is None else self._last
         return PlayState(np.array(self._delta), np.array(last))
@@ -554,7 +554,7 @@ class DynamicSimulator:
 
 
 def _parse_friction_state(state: Any, m: int) -> tuple[list, list | None]:
-    """(delta, last command or None) from None, a :class:`cdpm_env.friction.PlayState`, a mapping,
+    """(delta, last command or None) from None, a :class:`cdpm_env.model.friction.PlayState`, a mapping,
     a ``(delta, last_command)`` pair or a bare delta array. A NaN last command means none yet."""
     if state is None:
         return [0.0] * m, None

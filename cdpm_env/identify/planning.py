@@ -1,7 +1,7 @@
 """Measurement planning for the elastostatic identification: which poses, in which order.
 
 On a real rig measurements are the cost, so the poses are chosen for the information they carry
-about the parameters of :class:`cdpm_env.elastostatic.ElastostaticModel`.
+about the parameters of :class:`cdpm_env.identify.elastostatic.ElastostaticModel`.
 
 Criterion (D-optimal). With J_k (2 x k) the sensitivity of measured pose k to the fitted
 parameters at the nominal model (prior mean), whitened by the noise sigma and expressed in
@@ -38,16 +38,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import trajectories
-from .elastostatic import (
+from cdpm_env.task import targets
+from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     ElastostaticModel,
     ParameterMap,
     _resolve_prior,
     home_state,
 )
-from .friction import PlayState
-from .mechanism import Mechanism
+from cdpm_env.model.friction import PlayState
+from cdpm_env.model.mechanism import Mechanism
 
 SQUARE_HALF_MM = 260.0
 DEFAULT_GRID_MM = 20.0
@@ -206,7 +206,7 @@ def line_prediction_std(
     model, W, M0 = _setup(mechanism, prior, noise_sigma_mm, fit, pulley_radius_mm)
     Js = scaled_jacobian(model, W, plan_commands)
     cov = np.linalg.inv(M0 + np.einsum("nik,nil->kl", Js, Js))
-    line = trajectories.line_p2p3() if line_mm is None else np.asarray(line_mm, dtype=np.float64)
+    line = targets.line_p2p3() if line_mm is None else np.asarray(line_mm, dtype=np.float64)
     Jl = scaled_jacobian(model, W, nominal_commands(mechanism, line)) * float(noise_sigma_mm)
     C = np.einsum("nik,kl,njl->nij", Jl, cov, Jl)
     return np.sqrt(C[:, 0, 0] + C[:, 1, 1])
@@ -221,13 +221,13 @@ def compare_with_random(
     **kwargs,
 ) -> dict:
     """The D-optimal plan against the paper's random static points (default: the 50 points of
-    :func:`cdpm_env.trajectories.static_points` with seed 2023, as ``GeometricCompensation``
+    :func:`cdpm_env.task.targets.static_points` with seed 2023, as ``GeometricCompensation``
     measures them). Returns ``{name: {"n", "logdet", "line_std_max_mm", "line_std_mean_mm",
     "reversals"}}`` for ``"d_optimal"`` and ``"random"``."""
     if plan is None:
         plan = plan_measurements(mechanism, n_points, **kwargs)
     if random_points_mm is None:
-        random_points_mm = trajectories.static_points(50, seed=2023)
+        random_points_mm = targets.static_points(50, seed=2023)
     rc = nominal_commands(mechanism, random_points_mm)
     keys = ("prior", "noise_sigma_mm", "fit", "pulley_radius_mm")
     kw = {k: v for k, v in kwargs.items() if k in keys}

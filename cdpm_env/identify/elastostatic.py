@@ -1,17 +1,17 @@
 """The elastostatic model: the rig's own physics as an identifiable, invertible model.
 
-Where the rigid model of :mod:`cdpm_env.identification` (the paper's Eq. 13) stops, this model
+Where the rigid model of :mod:`cdpm_env.identify.rigid` (the paper's Eq. 13) stops, this model
 has exactly the physics of the simulated rig (``docs/physics.md``):
 
 * tension-only elastic cables ``T_i = EA_i / l0_i * max(0, lambda_i(P) - l0_i)``;
 * free lengths ``l0_i = c_i + dl_i + delta_i`` with the zero-length errors dl_i and the pulley
   friction shift delta_i of the play operator
   ``delta_i[k] = clip(delta_i[k-1] - (c_i[k] - c_i[k-1]), -b_i, b_i)``
-  (:func:`cdpm_env.friction.play_operator`, run from the home state delta = 0);
+  (:func:`cdpm_env.model.friction.play_operator`, run from the home state delta = 0);
 * gravity on the end-effector of the known mass; the equilibrium of
-  :func:`cdpm_env.statics.solve_equilibrium`;
+  :func:`cdpm_env.model.statics.solve_equilibrium`;
 * an optional pulley radius (a fixed, known design value; the exit points are then the tangent
-  points at the home pose, :mod:`cdpm_env.cables`).
+  points at the home pose, :mod:`cdpm_env.model.cables`).
 
 Parameters: exit points ``anchors_mm (m, 2)``, zero-length errors ``zero_length_mm (m,)``,
 stiffness ``EA_N (m,)``, friction play half-widths ``friction_half_width_mm (m,)`` (b_i). The full
@@ -57,10 +57,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from .cables import PulleyLayout, cable_geometry
-from .friction import PlayState, play_operator_with_derivative
-from .mechanism import Mechanism
-from .statics import solve_equilibrium
+from cdpm_env.model.cables import PulleyLayout, cable_geometry
+from cdpm_env.model.friction import PlayState, play_operator_with_derivative
+from cdpm_env.model.mechanism import Mechanism
+from cdpm_env.model.statics import solve_equilibrium
 
 GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common")
 DEFAULT_FIT = ("anchors", "zero_length", "EA", "friction")
@@ -206,7 +206,7 @@ class ElastostaticModel:
         return c + self.zero_length_mm + delta, D, end
 
     def equilibrium(self, commands, start_state: PlayState | None = None, P0=None):
-        """The :class:`cdpm_env.statics.Equilibrium` of each command, in execution order."""
+        """The :class:`cdpm_env.model.statics.Equilibrium` of each command, in execution order."""
         l0, _, _ = self.free_lengths(commands, start_state)
         return solve_equilibrium(
             self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, P0=P0
@@ -221,7 +221,7 @@ class ElastostaticModel:
         """Positions (n, 2) and their Jacobian dP/dtheta (n, 2, 5m) w.r.t. the full parameters.
 
         At the equilibrium F(P, theta) = sum T_i u_i + w = 0, so dP/dtheta = H^-1 dF/dtheta with
-        H the potential's Hessian (:mod:`cdpm_env.statics`); dF/dl0_i = -EA_i lambda_i / l0_i^2 u_i,
+        H the potential's Hessian (:mod:`cdpm_env.model.statics`); dF/dl0_i = -EA_i lambda_i / l0_i^2 u_i,
         dF/dEA_i = T_i / EA_i u_i, dF/da_i = H_i (radius 0; central differences otherwise) and
         dl0_i/db_i = d delta_i / d b_i from the play operator."""
         l0, D, _ = self.free_lengths(commands, start_state)

@@ -131,7 +131,7 @@ class Mechanism:
     def nominal_command(self, points_mm: np.ndarray) -> np.ndarray:
         """The controller's drive lengths ``(n, m)`` for positions ``(n, 2)``: inverse kinematics
         on the nominal design (Eq. 1) followed by the pretension rule."""
-        from .kinematics import inverse_kinematics
+        from cdpm_env.model.kinematics import inverse_kinematics
 
         pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
         return self.command_from_geometric(inverse_kinematics(self.anchors_mm, pts))

@@ -1,0 +1,1 @@
+"""Tools for a real rig: rig files (TOML, CSV), ``calibrate`` and ``compensate``."""

@@ -1,0 +1,177 @@
+"""The project's strongest compensator: elastostatic identification on a planned measurement set.
+
+:class:`ElastostaticCompensation` is a :class:`cdpm_env.compensation.layers.CommandLayer`. At calibration it
+
+1. plans ``n_points`` poses (:func:`cdpm_env.identify.planning.plan_measurements`: greedy D-optimal on
+   the 520 mm square, friction-aware order) - deterministic, no measurement;
+2. resets the rig to the home pose and executes the planned poses' nominal commands in the
+   planned order, measuring each (``n_points`` counted measurements, nothing else);
+3. identifies the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`:
+   exit points, zero lengths, EA, friction play of every cable, with the default prior).
+
+``command_for(points)`` then returns the model's direction-aware commands for the points *in the
+order given*, starting from the rig's home state (delta = 0 at ``rig.home_command_mm``, which is
+where ``rig.reset()`` leaves it): the friction state depends on the whole command sequence, so
+the commands of a trajectory must be asked for in one call, for the full target sequence, and
+executed in that order from a reset rig - exactly what the env does after ``reset()``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from cdpm_env.identify.elastostatic import (
+    DEFAULT_FIT,
+    DEFAULT_MIN_TENSION_N,
+    ElastostaticModel,
+    identify_elastostatic,
+)
+from cdpm_env.model.friction import PlayState
+from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_measurements
+from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
+
+TENSION_REFERENCES = ("calibration", "pretension")
+
+
+def compensated_commands(
+    model: ElastostaticModel,
+    targets_mm,
+    start_state: PlayState | None = None,
+    *,
+    tension_reference: str = "calibration",
+    min_tension_N: float = DEFAULT_MIN_TENSION_N,
+) -> np.ndarray:
+    """The compensated commands (n, m) of the targets in execution order from ``start_state``
+    (default: home), as :class:`ElastostaticCompensation` and ``python -m cdpm_env.compensate``
+    compute them.
+
+    ``tension_reference="pretension"``: the distribution closest to the uniform pretension
+    (:meth:`ElastostaticModel.commands_for` as is). ``"calibration"`` (default): closest to the
+    tensions the model predicts for the *nominal* command of each target, i.e. the tension regime
+    in which the calibration poses were measured. Why: the weakest direction of the
+    identification is a common scale of EA (a common stretch change the zero lengths absorb
+    where the data were taken); commanding the same tension regime as the calibration keeps the
+    compensated poses on the well-determined side of that direction (li2023, 40 planned poses:
+    the true error on P2P3 drops from ~0.2-0.3 mm to ~0.1 mm, see docs/beyond_paper.md).
+    """
+    if tension_reference not in TENSION_REFERENCES:
+        raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
+                         f"got {tension_reference!r}")
+    pts = np.atleast_2d(np.asarray(targets_mm, dtype=np.float64))
+    home = model.home_state() if start_state is None else start_state
+    ref = None
+    if tension_reference == "calibration":
+        ref = model.equilibrium(nominal_commands(model.mechanism, pts), home).tensions_N
+    return model.commands_for(pts, home, min_tension_N=min_tension_N, reference_tensions_N=ref)
+
+
+class ElastostaticCompensation(CommandLayer):
+    """Elastostatic identification + direction-aware model inversion (see the module docstring).
+
+    Parameters
+    ----------
+    env : the compensation env (this layer must be the innermost compensator: it measures with
+        the nominal commands).
+    n_points : planned measurements (default 40).
+    region_mm, grid_mm : the planning candidates (default the 520 mm square, 20 mm grid).
+    prior, fit : passed to :func:`identify_elastostatic`.
+    min_tension_N : minimum cable tension of the commanded distributions.
+    noise_sigma_mm : the camera's noise per axis (default: the scenario's [sensor] value, a
+        known specification of the measuring system).
+    pulley_radius_mm : the known pulley radius (default: the scenario's design value).
+    tension_reference : ``"calibration"`` (default) or ``"pretension"``, see
+        :func:`compensated_commands`.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        n_points: int = 40,
+        *,
+        region_mm=None,
+        grid_mm: float = DEFAULT_GRID_MM,
+        prior="default",
+        fit=DEFAULT_FIT,
+        min_tension_N: float = DEFAULT_MIN_TENSION_N,
+        noise_sigma_mm: float | None = None,
+        pulley_radius_mm: float | None = None,
+        tension_reference: str = "calibration",
+    ) -> None:
+        if tension_reference not in TENSION_REFERENCES:
+            raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
+                             f"got {tension_reference!r}")
+        self.tension_reference = tension_reference
+        if _has_command_layer(env):
+            raise ValueError("ElastostaticCompensation must be the innermost compensator layer")
+        super().__init__(env)
+        if int(n_points) < 1:
+            raise ValueError(f"n_points must be >= 1, got {n_points}")
+        base = env.unwrapped
+        self.n_points = int(n_points)
+        self.region_mm = region_mm
+        self.grid_mm = float(grid_mm)
+        self.prior = prior
+        self.fit = tuple(fit)
+        self.min_tension_N = float(min_tension_N)
+        sc = base.scenario
+        self.noise_sigma_mm = float(
+            sc.sensor.noise_sigma_mm if noise_sigma_mm is None else noise_sigma_mm
+        )
+        if self.noise_sigma_mm <= 0:
+            self.noise_sigma_mm = 0.01  # a noise-free camera: any small whitening scale
+        self.pulley_radius_mm = float(
+            sc.truth.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
+        )
+        self.plan = None
+        self.identification = None
+        self.model = None
+        self._cache: dict = {}
+
+    def make_plan(self):
+        """The measurement plan (computed once; it depends only on the nominal mechanism)."""
+        if self.plan is None:
+            self.plan = plan_measurements(
+                self.env.unwrapped.mechanism,
+                self.n_points,
+                region_mm=self.region_mm,
+                grid_mm=self.grid_mm,
+                prior=self.prior,
+                noise_sigma_mm=self.noise_sigma_mm,
+                fit=self.fit,
+                pulley_radius_mm=self.pulley_radius_mm,
+            )
+        return self.plan
+
+    def calibrate(self, rig) -> None:
+        plan = self.make_plan()
+        rig.reset()
+        res = rig.execute(plan.commands_mm)
+        self.identification = identify_elastostatic(
+            rig.mechanism,
+            plan.commands_mm,
+            res.measured_mm,
+            prior=self.prior,
+            fit=self.fit,
+            noise_sigma_mm=self.noise_sigma_mm,
+            pulley_radius_mm=self.pulley_radius_mm,
+            start_state=PlayState.at(rig.home_command_mm),
+        )
+        self.model = self.identification.model
+        self._home = np.array(rig.home_command_mm)
+        self._cache = {}
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        if self.model is None:
+            raise RuntimeError("ElastostaticCompensation: call reset() first (it calibrates)")
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        key = pts.tobytes()
+        if key not in self._cache:
+            self._cache[key] = compensated_commands(
+                self.model, pts, PlayState.at(self._home),
+                tension_reference=self.tension_reference, min_tension_N=self.min_tension_N,
+            )
+        return self._cache[key].copy()
+
+
+__all__ = ["ElastostaticCompensation", "compensated_commands"]

@@ -1,0 +1,1 @@
+"""Identification from rig measurements: rigid (Eq. 18-20), elastostatic, and measurement planning."""

@@ -1,0 +1,299 @@
+"""The simulated rig: the "real machine" that compensators command and measure.
+
+A :class:`Rig` holds a hidden truth drawn from a scenario and a truth seed (exit points, zero
+lengths, stiffness, pulley friction and radius, sensor noise; see :mod:`cdpm_env.sim.scenario`). It
+executes drive-length commands in order, carrying the pulley friction state from command to
+command (:mod:`cdpm_env.model.friction`), finds where the end-effector comes to rest
+(:mod:`cdpm_env.model.statics`, or the pymunk simulator of :mod:`cdpm_env.sim.dynamics`) and measures it
+with Gaussian noise. Compensators see only ``rig.mechanism`` (nominal) and the measurements;
+``rig.truth`` is there for tests and diagnostics.
+
+Seeds. ``SeedSequence(truth_seed).spawn(2)`` gives two child sequences: the first seeds the
+generator from which :func:`cdpm_env.sim.scenario.draw_truth` draws the truth, the second the sensor
+noise generator, unless ``noise_seed`` is given (then ``default_rng(noise_seed)``).
+:meth:`Rig.reseed_noise` replaces the noise generator by ``default_rng(seed)`` and leaves the truth
+alone. Same seeds, same commands in the same order: same numbers, bit for bit; a pickled rig
+continues exactly where the original would.
+
+Faults. Commands that are not finite, not positive or not of shape (n, m) raise ``ValueError``
+naming the shape or the row. Commands that are valid numbers but physically unreachable are
+*reported* by default: a row whose equilibrium lies outside the frame (the convex hull of the
+true exit points), whose cables are all slack, or whose equilibrium did not converge has
+``ok = False`` and a message naming the row in ``messages[row]``; its ``position_mm`` is the
+solver's last (finite) estimate, never NaN, but not to be trusted. ``Rig(..., on_fault="raise")``
+raises :class:`RigFault` naming the first bad row instead, before the rig's state changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cdpm_env.model import statics
+from cdpm_env.model.friction import PlayState, play_operator
+from cdpm_env.model.kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
+from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario
+
+FIDELITIES = ("kinematic", "quasi_static", "dynamic")
+DYNAMIC_MODES = ("settle", "run")
+
+
+class RigFault(RuntimeError):
+    """A command the rig cannot execute (end-effector outside the frame, all cables slack, no
+    equilibrium). Raised only with ``on_fault="raise"``; the message names the row."""
+
+
+@dataclass(frozen=True)
+class RigResult:
+    """What one :meth:`Rig.execute` call produced, one row per command (n rows).
+
+    command_mm (n, m) the drive lengths executed; free_length_mm (n, m) the true unstretched
+    effector-side lengths l0 = c + dl + delta; position_mm (n, 2) the true attained position;
+    measured_mm (n, 2) position + sensor noise (NaN when ``measure=False``); tensions_N (n, m);
+    slack (n, m) bool; ok (n,) bool; messages: tuple of n strings, "" for rows that are ok.
+    """
+
+    command_mm: np.ndarray
+    free_length_mm: np.ndarray
+    position_mm: np.ndarray
+    measured_mm: np.ndarray
+    tensions_N: np.ndarray
+    slack: np.ndarray
+    ok: np.ndarray
+    messages: tuple
+
+
+def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
+    if isinstance(truth_seed, (bool, np.bool_)) or not isinstance(
+        truth_seed, (int, np.integer, np.random.SeedSequence)
+    ):
+        raise ValueError(f"truth_seed must be an int or a SeedSequence, got {truth_seed!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+    ss = (
+        truth_seed
+        if isinstance(truth_seed, np.random.SeedSequence)
+        else np.random.SeedSequence(int(truth_seed))
+    )
+    # spawn from a copy so that the caller's SeedSequence is not advanced
+    ss = np.random.SeedSequence(ss.entropy, spawn_key=ss.spawn_key, pool_size=ss.pool_size)
+    truth_ss, noise_ss = ss.spawn(2)
+    return truth_ss, noise_ss
+
+
+class Rig:
+    """The simulated machine of one scenario and truth seed.
+
+    Parameters
+    ----------
+    scenario : a shipped name, a .toml path, a mapping or a :class:`Scenario`.
+    truth_seed : int or SeedSequence choosing the hidden truth (and, by default, the noise).
+    noise_seed : optional seed of the sensor noise generator.
+    fidelity : ``"quasi_static"`` (default, :func:`statics.solve_equilibrium`), ``"dynamic"``
+        (pymunk, :class:`cdpm_env.sim.dynamics.DynamicSimulator`), or ``"kinematic"``: the rigid-cable
+        world of the paper's simulations (Eq. 13, F_r = f(a + da, l + dl)): the end-effector sits
+        at the least-squares forward kinematics of the true exit points for the intended
+        geometric lengths plus the zero-length errors; no stretch, no friction; the tensions
+        reported are the distribution closest to the pretension that balances gravity.
+    on_fault : ``"report"`` (default) or ``"raise"`` (see the module docstring).
+    control_period_s : dynamic fidelity: each command is ramped in over this time.
+    dynamic_mode : dynamic fidelity: ``"settle"`` (default; after the ramp, hold the command until
+        the body is at rest, which agrees with the quasi-static rig) or ``"run"`` (record the state
+        at the end of each period, a trajectory in time).
+    """
+
+    def __init__(
+        self,
+        scenario: Any = "li2023",
+        truth_seed: Any = 0,
+        noise_seed: Any = None,
+        fidelity: str = "quasi_static",
+        *,
+        on_fault: str = "report",
+        control_period_s: float = 0.05,
+        dynamic_mode: str = "settle",
+        settle_max_s: float = 2.0,
+        settle_tol_mm: float = 1e-4,
+    ) -> None:
+        if fidelity not in FIDELITIES:
+            raise ValueError(f"fidelity must be one of {FIDELITIES}, got {fidelity!r}")
+        if on_fault not in ("report", "raise"):
+            raise ValueError(f"on_fault must be 'report' or 'raise', got {on_fault!r}")
+        if dynamic_mode not in DYNAMIC_MODES:
+            raise ValueError(f"dynamic_mode must be one of {DYNAMIC_MODES}, got {dynamic_mode!r}")
+        self.scenario: Scenario = load_scenario(scenario)
+        self.fidelity = fidelity
+        self.on_fault = on_fault
+        self.control_period_s = float(control_period_s)
+        self.dynamic_mode = dynamic_mode
+        self.settle_max_s = float(settle_max_s)
+        self.settle_tol_mm = float(settle_tol_mm)
+        truth_ss, noise_ss = _seed_sequences(truth_seed)
+        self.truth_seed = truth_seed
+        self.truth: RigTruth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
+        self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
+        self.measurements = 0
+        from scipy.spatial import ConvexHull
+
+        self._hull = ConvexHull(self.truth.anchors_mm).equations.copy()
+        self._half_width = self.truth.friction_half_width_mm
+        self.home_command_mm = self.mechanism.home_command_mm
+        self.home_command_mm.setflags(write=False)
+        self._sim = None
+        if fidelity == "dynamic":
+            from cdpm_env.sim.dynamics import DynamicSimulator  # lazy: pymunk only when asked for
+
+            self._sim = DynamicSimulator(self.truth, self.truth.mass_kg)
+        self.reset()
+
+    # -- state --------------------------------------------------------------------------------
+    @property
+    def mechanism(self):
+        """The nominal mechanism (what the controller knows)."""
+        return self.scenario.mechanism
+
+    @property
+    def m(self) -> int:
+        return self.mechanism.m
+
+    @property
+    def friction_state(self) -> PlayState:
+        """The pulley friction state (delta and last command), carried across executes."""
+        return self._play
+
+    def reset(self) -> None:
+        """Return the friction state to the home pose: delta = 0, last command = the home command.
+
+        The measurement count and the noise generator are not reset (measurements are a cost
+        that accumulates over a rig's life)."""
+        self._play = PlayState.at(self.home_command_mm)
+        if self._sim is not None:
+            eq, _ = self._equilibrium(self.home_command_mm[None, :], np.zeros((1, self.m)))
+            self._sim.reset(
+                position_mm=eq.position_mm[0],
+                friction_state=self._play,
+                command_mm=self.home_command_mm,
+            )
+
+    def reseed_noise(self, seed: Any) -> None:
+        """Replace the sensor noise generator by ``numpy.random.default_rng(seed)``."""
+        self._noise_rng = np.random.default_rng(seed)
+
+    # -- physics ------------------------------------------------------------------------------
+    def _equilibrium(
+        self, commands: np.ndarray, delta: np.ndarray
+    ) -> tuple[statics.Equilibrium, np.ndarray]:
+        """The true equilibrium of ``commands`` with friction shifts ``delta``, and the free
+        lengths l0 = c + dl + delta it was solved for."""
+        t = self.truth
+        l0 = t.free_length_from_command(commands, delta)
+        if np.any(l0 <= 0):
+            row = int(np.argwhere(l0 <= 0)[0, 0])
+            raise ValueError(f"commands_mm row {row} gives a non-positive free length")
+        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        return eq, l0
+
+    def _validate(self, commands_mm: Any) -> np.ndarray:
+        try:
+            c = np.array(commands_mm, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError("commands_mm must be an (n, m) array of numbers") from None
+        if c.ndim != 2 or c.shape[1] != self.m:
+            raise ValueError(f"commands_mm must have shape (n, {self.m}), got {c.shape}")
+        bad = ~np.all(np.isfinite(c), axis=1)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"commands_mm row {row} is not finite: {c[row].tolist()}")
+        bad = np.any(c <= 0, axis=1)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"commands_mm row {row} has a non-positive length: {c[row].tolist()}")
+        return c
+
+    def _inside(self, P: np.ndarray) -> np.ndarray:
+        return np.all(P @ self._hull[:, :2].T + self._hull[:, 2] <= 0.0, axis=1)
+
+    def execute(self, commands_mm: Any, *, measure: bool = True) -> RigResult:
+        """Execute drive-length commands ``(n, m)`` in order and (by default) measure each pose.
+
+        Every row counts as one measurement when ``measure`` is True."""
+        c = self._validate(commands_mm)
+        n = c.shape[0]
+        if self.fidelity == "kinematic":
+            P, T, slack, conv, l0 = self._kinematic(c)
+            new_state = self._play
+            what = "forward kinematics did not converge"
+        elif self._sim is None:
+            delta, new_state = play_operator(c, self._half_width, self._play)
+            eq, l0 = self._equilibrium(c, delta)
+            P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
+            what = "no equilibrium found"
+        else:
+            P, T, slack, conv, l0, new_state = self._run_dynamic(c)
+            what = "did not come to rest"
+        inside = self._inside(P)
+        all_slack = np.all(slack, axis=1)
+        ok = conv & inside & ~all_slack
+        messages = [""] * n
+        for k in np.flatnonzero(~ok):  # only the faulty rows get a message
+            if all_slack[k]:
+                messages[k] = f"row {k}: every cable is slack (end-effector at {P[k].tolist()})"
+            elif not inside[k]:
+                messages[k] = (
+                    f"row {k}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
+                )
+            else:
+                messages[k] = f"row {k}: {what}"
+        if self.on_fault == "raise" and not ok.all():
+            raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
+        self._play = new_state
+        if measure:
+            z = self._noise_rng.standard_normal((n, 2))
+            measured = P + self.truth.noise_sigma_mm * z
+            self.measurements += n
+        else:
+            measured = np.full((n, 2), np.nan)
+        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages))
+
+    def _kinematic(self, c: np.ndarray):
+        t = self.truth
+        lengths = self.mechanism.geometric_from_command(c) + t.zero_length_mm
+        fk = solve_forward_kinematics(t.anchors_mm, lengths)
+        P = fk.position_mm
+        u = jacobian(t.anchors_mm, P)  # (n, m, 2)
+        A = np.transpose(u, (0, 2, 1))  # (n, 2, m): sum_i T_i u_i = A T
+        T0 = np.full(c.shape, self.mechanism.pretension_N)
+        imbalance = np.einsum("nim,nm->ni", A, T0) + t.weight_N
+        # minimum-norm change of the pretension that balances gravity: dT = -A^+ imbalance
+        T = T0 - np.einsum("nim,ni->nm", pseudo_inverse(u), imbalance)
+        return P, T, T <= 0.0, fk.converged, lengths
+
+    def _run_dynamic(self, c: np.ndarray):
+        sim = self._sim
+        if self.on_fault == "raise":
+            import copy
+
+            saved = copy.deepcopy(sim)
+        if self.dynamic_mode == "settle":
+            res = sim.settle(
+                c,
+                max_s=self.settle_max_s,
+                tol_mm=self.settle_tol_mm,
+                ramp_s=self.control_period_s,
+            )
+            conv = res.settled
+        else:
+            res = sim.run(c, self.control_period_s, ramp=True)
+            conv = np.all(np.isfinite(res.position_mm), axis=1)
+        state = sim.friction_state
+        if self.on_fault == "raise":
+            inside = self._inside(res.position_mm)
+            if not np.all(conv & inside & ~np.all(res.slack, axis=1)):
+                self._sim = saved
+        return res.position_mm, res.tensions_N, res.slack, conv, res.free_length_mm, state
+
+    def __repr__(self) -> str:
+        return (
+            f"Rig(scenario={self.scenario.name!r}, truth_seed={self.truth_seed!r}, "
+            f"fidelity={self.fidelity!r}, measurements={self.measurements})"
+        )

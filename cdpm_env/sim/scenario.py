@@ -1,0 +1,375 @@
+"""Scenarios: the nominal mechanism, how the real machine differs from it, and the sensor.
+
+A scenario is data: a TOML file (read with the standard library's ``tomllib``), a mapping with the
+same tables, or a :class:`Scenario`. Schema (units are in the names; the values are the shipped
+li2023's)::
+
+    name = "li2023"                  # required string
+    description = "..."              # optional string
+    [mechanism]                      # what the controller knows (Mechanism.from_mapping)
+    anchors_mm = [[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]]
+    mass_kg = 0.3
+    cable_EA_N = 5000.0
+    pretension_N = 20.0
+    [truth]                          # how the real machine differs; drawn per truth seed
+    anchor_sigma_mm = 6.0            # exit-point error, per coordinate, N(0, sigma^2)
+    zero_length_sigma_mm = 2.9       # zero-length error, N(0, sigma^2)
+    EA_rel_sigma = 0.11              # true EA = nominal * max(0.05, 1 + sigma N(0, 1)), sigma < 0.25
+    friction_N = 4.12                # Coulomb friction of every pulley
+    pulley_radius_mm = 0.0           # 0: exit point fixed (Eq. 1)
+    drive_segment_mm = 1500.0        # cable between pulley and drive (friction play width); optional
+    damping_N_s_per_mm = 0.03        # cable damping, dynamic fidelity only; optional
+    [sensor]
+    noise_sigma_mm = 0.16            # Gaussian measurement noise per axis
+
+Unknown keys, missing keys and bad values raise ``ValueError`` naming the key, e.g.
+``[truth] friction_N must be >= 0, got -1.0``. Every key of DESIGN.md's published schema is
+required; the two this project added, ``drive_segment_mm`` and ``damping_N_s_per_mm``, default to
+1500 mm and 0.03 N s/mm when left out (:data:`TRUTH_DEFAULTS`), so a file written to the
+published schema loads unchanged.
+
+The truth of a rig is drawn by :func:`draw_truth` from a ``numpy.random.Generator`` in this fixed
+order (all draws are made even when a sigma is 0, so changing one sigma never shifts the others):
+
+1. ``standard_normal((m, 2))`` -> exit-point errors ``anchor_sigma_mm * z``;
+2. ``standard_normal(m)`` -> zero-length errors ``zero_length_sigma_mm * z``;
+3. ``standard_normal(m)`` -> ``EA = cable_EA_N * max(0.05, 1 + EA_rel_sigma * z)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomllib
+
+from cdpm_env.model.friction import half_width_mm
+from cdpm_env.model.mechanism import Mechanism, check_table_keys, weight_of
+
+TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
+TRUTH_KEYS = (
+    "anchor_sigma_mm",
+    "zero_length_sigma_mm",
+    "EA_rel_sigma",
+    "friction_N",
+    "pulley_radius_mm",
+    "drive_segment_mm",
+    "damping_N_s_per_mm",
+)
+SENSOR_KEYS = ("noise_sigma_mm",)
+EA_REL_SIGMA_MAX = 0.25
+#: Keys beyond DESIGN.md's schema take these defaults when a file leaves them out, so a scenario
+#: written to the published schema loads as it is (the shipped files state every key).
+TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03}
+
+
+def toml_value(v: Any) -> str:
+    """A TOML value: strings quoted, bools, ints, arrays (lists, tuples, numpy arrays) and floats
+    written with ``repr`` (shortest round-trip; nan and +-inf as TOML spells them)."""
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (list, tuple, np.ndarray)):
+        items = v.tolist() if isinstance(v, np.ndarray) else v
+        return "[" + ", ".join(toml_value(x) for x in items) + "]"
+    f = float(v)
+    if math.isnan(f):
+        return "nan"
+    if math.isinf(f):
+        return "inf" if f > 0 else "-inf"
+    return repr(f)
+
+
+def _number(where: str, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{where} {key} must be a number, got {value!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+    v = float(value)
+    if not np.isfinite(v):
+        raise ValueError(f"{where} {key} must be finite, got {v}")
+    if v < 0:
+        raise ValueError(f"{where} {key} must be >= 0, got {v}")
+    return v
+
+
+def _check_table(where: str, table: Any, keys: tuple[str, ...]) -> dict[str, float]:
+    check_table_keys(where, table, keys)
+    return {k: _number(where, k, table[k]) for k in keys}
+
+
+@dataclass(frozen=True)
+class TruthSpec:
+    """The ``[truth]`` table: distributions and values of the hidden machine parameters."""
+
+    anchor_sigma_mm: float
+    zero_length_sigma_mm: float
+    EA_rel_sigma: float
+    friction_N: float
+    pulley_radius_mm: float
+    drive_segment_mm: float
+    damping_N_s_per_mm: float
+
+    def __post_init__(self) -> None:
+        vals = _check_table("[truth]", {k: getattr(self, k) for k in TRUTH_KEYS}, TRUTH_KEYS)
+        for k, v in vals.items():
+            object.__setattr__(self, k, v)
+        if self.EA_rel_sigma >= EA_REL_SIGMA_MAX:
+            raise ValueError(
+                f"[truth] EA_rel_sigma must be < {EA_REL_SIGMA_MAX}, got {self.EA_rel_sigma}"
+            )
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any]) -> TruthSpec:
+        if isinstance(table, Mapping):
+            table = {**TRUTH_DEFAULTS, **table}
+        return cls(**_check_table("[truth]", table, TRUTH_KEYS))
+
+    def to_mapping(self) -> dict:
+        return {k: getattr(self, k) for k in TRUTH_KEYS}
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """The ``[sensor]`` table."""
+
+    noise_sigma_mm: float
+
+    def __post_init__(self) -> None:
+        v = _check_table("[sensor]", {"noise_sigma_mm": self.noise_sigma_mm}, SENSOR_KEYS)
+        object.__setattr__(self, "noise_sigma_mm", v["noise_sigma_mm"])
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any]) -> SensorSpec:
+        return cls(**_check_table("[sensor]", table, SENSOR_KEYS))
+
+    def to_mapping(self) -> dict:
+        return {"noise_sigma_mm": self.noise_sigma_mm}
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated, immutable scenario: ``name``, ``mechanism`` (nominal), ``truth``, ``sensor``."""
+
+    name: str
+    mechanism: Mechanism
+    truth: TruthSpec
+    sensor: SensorSpec
+    description: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.description, str):
+            raise ValueError(f"description must be a string, got {self.description!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+        for attr, cls in (("mechanism", Mechanism), ("truth", TruthSpec), ("sensor", SensorSpec)):
+            if not isinstance(getattr(self, attr), cls):
+                raise ValueError(f"{attr} must be a {cls.__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+        if self.truth.pulley_radius_mm > 0:
+            d = np.hypot(*self.mechanism.anchors_mm.T)
+            if np.any(d <= self.truth.pulley_radius_mm):
+                raise ValueError("[truth] pulley_radius_mm must be smaller than the anchors' "
+                                 "distance to the home pose")
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Scenario):
+            return NotImplemented
+        return self.to_mapping() == other.to_mapping()
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str = "scenario") -> Scenario:
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+        unknown = sorted(set(data) - set(TOP_KEYS))
+        if unknown:
+            raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(TOP_KEYS)}")
+        missing = [k for k in ("name", "mechanism", "truth", "sensor") if k not in data]
+        if missing:
+            raise ValueError(f"{where} is missing key(s) {missing}")
+        return cls(
+            name=data["name"],
+            mechanism=Mechanism.from_mapping(data["mechanism"]),
+            truth=TruthSpec.from_mapping(data["truth"]),
+            sensor=SensorSpec.from_mapping(data["sensor"]),
+            description=data.get("description", ""),
+        )
+
+    def to_mapping(self) -> dict:
+        """The scenario as nested dicts (the TOML tables); ``from_mapping`` round-trips it."""
+        out = {"name": self.name}
+        if self.description:
+            out["description"] = self.description
+        out["mechanism"] = self.mechanism.to_mapping()
+        out["truth"] = self.truth.to_mapping()
+        out["sensor"] = self.sensor.to_mapping()
+        return out
+
+    def to_toml(self) -> str:
+        """TOML text of the scenario (``load_scenario`` reads it back)."""
+        d = self.to_mapping()
+        lines = [f"name = {toml_value(d['name'])}"]
+        if "description" in d:
+            lines.append(f"description = {toml_value(d['description'])}")
+        for table in ("mechanism", "truth", "sensor"):
+            lines.append(f"\n[{table}]")
+            lines += [f"{k} = {toml_value(v)}" for k, v in d[table].items()]
+        return "\n".join(lines) + "\n"
+
+    def with_changes(self, *, name: str | None = None, **tables: Mapping[str, Any]) -> Scenario:
+        """A copy with some keys replaced, e.g. ``s.with_changes(truth={"friction_N": 1.0})``.
+
+        Keyword arguments ``mechanism``, ``truth``, ``sensor`` are partial tables; values are
+        validated as in a file."""
+        d = self.to_mapping()
+        for table, changes in tables.items():
+            if table not in ("mechanism", "truth", "sensor"):
+                raise ValueError(f"unknown table {table!r}")
+            for k in changes:
+                if k not in d[table]:
+                    raise ValueError(f"[{table}] has no key {k!r}")
+            d[table] = {**d[table], **changes}
+        if name is not None:
+            d["name"] = name
+        return Scenario.from_mapping(d)
+
+
+@dataclass(frozen=True, eq=False)
+class RigTruth:
+    """The hidden truth of one simulated machine (drawn by :func:`draw_truth`).
+
+    Arrays are read-only float64. ``anchors_mm`` (m, 2) true exit points, ``zero_length_mm`` (m,)
+    zero-length errors dl_i (free length = command + dl + friction shift), ``EA_N`` (m,) true
+    stiffness, ``friction_N`` (m,) pulley friction, and the scalars ``pulley_radius_mm``,
+    ``drive_segment_mm``, ``damping_N_s_per_mm``, ``noise_sigma_mm``, ``mass_kg``.
+    """
+
+    anchors_mm: np.ndarray
+    zero_length_mm: np.ndarray
+    EA_N: np.ndarray
+    friction_N: np.ndarray
+    pulley_radius_mm: float
+    drive_segment_mm: float
+    damping_N_s_per_mm: float
+    noise_sigma_mm: float
+    mass_kg: float
+
+    def __post_init__(self) -> None:
+        for k in ("anchors_mm", "zero_length_mm", "EA_N", "friction_N"):
+            a = np.array(getattr(self, k), dtype=np.float64)
+            a.setflags(write=False)
+            object.__setattr__(self, k, a)
+        m = self.anchors_mm.shape[0]
+        if self.anchors_mm.shape != (m, 2) or any(
+            getattr(self, k).shape != (m,) for k in ("zero_length_mm", "EA_N", "friction_N")
+        ):
+            raise ValueError("RigTruth arrays must be (m, 2), (m,), (m,), (m,)")
+
+    @property
+    def m(self) -> int:
+        return int(self.anchors_mm.shape[0])
+
+    @property
+    def weight_N(self) -> np.ndarray:
+        return weight_of(self.mass_kg)
+
+    @property
+    def friction_half_width_mm(self) -> np.ndarray:
+        """Play half width b_i = F_i L_d / EA_i (m,) mm (see :mod:`cdpm_env.model.friction`)."""
+        return half_width_mm(self.friction_N, self.drive_segment_mm, self.EA_N)
+
+    def free_length_from_command(self, commands_mm: np.ndarray, delta_mm=0.0) -> np.ndarray:
+        """l0 = c + dl + delta (the contract's law)."""
+        return np.asarray(commands_mm, dtype=np.float64) + self.zero_length_mm + delta_mm
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, RigTruth):
+            return NotImplemented
+        return all(
+            np.array_equal(getattr(self, k), getattr(other, k))
+            for k in self.__dataclass_fields__
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
+    """Draw the hidden truth of ``scenario`` from ``rng`` in the documented fixed order."""
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
+    mech, spec = scenario.mechanism, scenario.truth
+    m = mech.m
+    z_anchor = rng.standard_normal((m, 2))
+    z_zero = rng.standard_normal(m)
+    z_ea = rng.standard_normal(m)
+    return RigTruth(
+        anchors_mm=mech.anchors_mm + spec.anchor_sigma_mm * z_anchor,
+        zero_length_mm=spec.zero_length_sigma_mm * z_zero,
+        EA_N=mech.cable_EA_N * np.maximum(0.05, 1.0 + spec.EA_rel_sigma * z_ea),
+        friction_N=np.full(m, spec.friction_N),
+        pulley_radius_mm=spec.pulley_radius_mm,
+        drive_segment_mm=spec.drive_segment_mm,
+        damping_N_s_per_mm=spec.damping_N_s_per_mm,
+        noise_sigma_mm=scenario.sensor.noise_sigma_mm,
+        mass_kg=mech.mass_kg,
+    )
+
+
+def scenario_dir() -> Path:
+    """Directory of the shipped scenario files."""
+    return Path(str(resources.files("cdpm_env") / "scenarios"))
+
+
+def available_scenarios() -> list[str]:
+    """Names of the shipped scenarios (``load_scenario`` accepts each)."""
+    return sorted(p.stem for p in scenario_dir().glob("*.toml"))
+
+
+def load_scenario(spec: str | Path | Mapping[str, Any] | Scenario) -> Scenario:
+    """A :class:`Scenario` from a shipped name (``"li2023"``), a path to a ``.toml`` file, a
+    mapping with the TOML tables, or a Scenario (returned as is)."""
+    if isinstance(spec, Scenario):
+        return spec
+    if isinstance(spec, Mapping):
+        return Scenario.from_mapping(spec)
+    if isinstance(spec, (str, Path)):
+        path = Path(spec)
+        if path.suffix != ".toml":
+            shipped = scenario_dir() / f"{spec}.toml"
+            if not shipped.is_file():
+                raise ValueError(
+                    f"unknown scenario {str(spec)!r}: not a shipped name "
+                    f"({available_scenarios()}) and not a .toml path"
+                )
+            path = shipped
+        if not path.is_file():
+            raise ValueError(f"scenario file {str(path)!r} does not exist")
+        with open(path, "rb") as fh:
+            try:
+                data = tomllib.load(fh)
+            except tomllib.TOMLDecodeError as exc:
+                raise ValueError(f"{path}: invalid TOML: {exc}") from None
+        try:
+            return Scenario.from_mapping(data, where=str(path))
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+    raise ValueError(f"cannot load a scenario from {type(spec).__name__}")
+
+
+__all__ = [
+    "RigTruth",
+    "Scenario",
+    "SensorSpec",
+    "TruthSpec",
+    "available_scenarios",
+    "draw_truth",
+    "load_scenario",
+    "scenario_dir",
+]
