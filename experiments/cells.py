@@ -22,7 +22,12 @@ from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.compensation.layers import GeometricCompensation, GridIDWCompensation
 from experiments.cache import source_hash
-from experiments.methods import parse_method
+from experiments.methods import (
+    PAPER_BUDGET,
+    PER_POINT_BUDGET,
+    QUICK_PER_POINT_BUDGET,
+    parse_method,
+)
 
 
 @dataclass(frozen=True)
@@ -33,7 +38,7 @@ class CellSpec:
     scenario: str = "li2023"
     seed: int = 0
     trajectory: str = "line"
-    budget: int = 3000  # objective evaluations per target (optimiser methods)
+    budget: int = PER_POINT_BUDGET  # objective evaluations per target (optimiser methods)
     rl_steps: int = 0  # environment steps for RL methods (0: the method's quick default)
     n_runs: int = 10  # repeated evaluation runs (ISO 9283)
     n_ident_points: int = 50  # static points measured for the geometric identification
@@ -149,7 +154,7 @@ def run_cell(spec: CellSpec) -> dict:
     env, layered = build_env(spec)
     policy = None
     evaluations = 0
-    if method.kind == "rl":
+    if method.kind == "agent":
         from cdpm_env.agents.sb3 import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
 
         steps = spec.rl_steps or DEFAULT_STEPS[method.base]
@@ -159,7 +164,7 @@ def run_cell(spec: CellSpec) -> dict:
         evaluations = steps
     layered.reset(seed=spec.seed)
     measurements = int(env.rig.measurements)
-    if method.kind != "rl":
+    if method.kind != "agent":
         evaluations = _evaluations(layered)
     wall_s = time.perf_counter() - t0
 
@@ -190,9 +195,6 @@ def run_cell(spec: CellSpec) -> dict:
     return record
 
 
-PAPER_BUDGET = 18030  # ISSA's paper settings: population 30, 500 iterations (30 + 500 x 36 evaluations)
-
-
 def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
     """The extra cells of the paper-reproduction section (``experiments.paper``).
 
@@ -201,7 +203,7 @@ def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
     direction), ISSA vs SSA with the paper's settings. Section 4.3: 50 static points in the
     workspace before and after ISSA. (Section 4.4 uses the main grid's ``issa+idw*`` line cells.)
     """
-    budget = 1000 if quick else PAPER_BUDGET
+    budget = QUICK_PER_POINT_BUDGET if quick else PAPER_BUDGET
     circle_seeds = list(seeds)[: 2 if quick else 5]
     n_runs = 3 if quick else 10
     cells = [
@@ -211,7 +213,8 @@ def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
     ]
     cells += [
         CellSpec(method=m, scenario=scenario, seed=s, trajectory="workspace",
-                 budget=1000 if quick else 3000, n_runs=n_runs)
+                 budget=QUICK_PER_POINT_BUDGET if quick else PER_POINT_BUDGET,
+                 n_runs=n_runs)
         for m in ("none", "issa") for s in seeds
     ]
     return cells
@@ -223,12 +226,13 @@ def build_cells(methods, scenarios, seeds, trajectories, quick: bool) -> list[Ce
     Quick: 1000 evaluations per target and 5 evaluation runs; full: 3000 and 10 (ISO 9283).
     Learning agents run on the first (main) trajectory only.
     """
-    budget, n_runs = (1000, 5) if quick else (3000, 10)
+    budget = QUICK_PER_POINT_BUDGET if quick else PER_POINT_BUDGET
+    n_runs = 5 if quick else 10
     main = [
         CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, budget=budget, n_runs=n_runs)
         for sc in scenarios for m in methods for s in seeds for t in trajectories
         # a learning agent trains per trajectory (tens of seconds): only on the main one
-        if t == trajectories[0] or parse_method(m).kind != "rl"
+        if t == trajectories[0] or parse_method(m).kind != "agent"
     ]
     extra = [c for c in paper_cells(scenarios[0], [int(s) for s in seeds], quick) if c not in main]
     return main + extra

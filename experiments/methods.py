@@ -1,8 +1,18 @@
-"""Method names of ``experiments.compare`` and what each one builds.
+"""The method registry of ``experiments.compare``: every name, its kind, default budget and help, once.
 
-A method name is a base compensator optionally followed by ``+idw<grid mm>``, e.g. ``issa+idw10``
-is geometric identification, per-point ISSA correction, then grid-IDW on a 10 mm grid: the paper's
-comprehensive method.
+A method name is a base method followed by zero or more layers, each ``+<layer><parameter>``:
+``issa+idw10`` is geometric identification, per-point ISSA correction, then grid-IDW on a 10 mm
+grid, the paper's comprehensive method. :func:`parse_method` reads a name against the registry;
+``experiments.cells`` builds the compensator chain from the parsed spec.
+
+Kinds of base method:
+
+- ``reference``: no compensation;
+- ``identification``: a compensator that identifies a model from rig measurements and inverts it;
+- ``optimiser``: identification as ``geometric``, then a per-point correction found by a black-box
+  optimiser of :mod:`optimizers` (budget: objective evaluations per target);
+- ``agent``: a Stable-Baselines3 agent of :mod:`cdpm_env.agents` trained on the rig (budget: env
+  steps, each a rig measurement).
 """
 
 from __future__ import annotations
@@ -10,54 +20,98 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-OPTIMISER_METHODS = ("issa", "ssa", "de", "cmaes", "random", "pso", "lsq")
-RL_METHODS = ("ppo", "sac", "td3")
-BASE_METHODS = ("none", "geometric", *OPTIMISER_METHODS, *RL_METHODS, "best")
+import optimizers
+from cdpm_env.agents.sb3 import DEFAULT_STEPS as AGENT_STEPS
+from cdpm_env.compensation.layers import DEFAULT_PER_POINT_BUDGET
+
+#: Objective evaluations per target of the per-point problems (full and ``--quick`` runs).
+PER_POINT_BUDGET = DEFAULT_PER_POINT_BUDGET
+QUICK_PER_POINT_BUDGET = 1000
+#: ISSA's settings in the paper (Section 3.2.2): population 30, 500 iterations.
+PAPER_BUDGET = optimizers.DEFAULT_BUDGET
+
+
+@dataclass(frozen=True)
+class BaseMethod:
+    """A registry entry: ``name``, ``kind`` (see the module docstring), help text, default budget."""
+
+    name: str
+    kind: str
+    help: str
+    budget: int = 0
+    budget_unit: str = ""
+
+
+@dataclass(frozen=True)
+class Layer:
+    """A compensator layer that goes on top of a base method: ``+<prefix><parameter>``."""
+
+    prefix: str
+    help: str
+    parameter: str  # what the number after the prefix is, with its unit
+
+
+def _optimiser(name: str, text: str) -> BaseMethod:
+    return BaseMethod(name, "optimiser", text, PER_POINT_BUDGET, "objective evaluations per target")
+
+
+def _agent(name: str, text: str) -> BaseMethod:
+    return BaseMethod(name, "agent", text, AGENT_STEPS[name], "env steps (rig measurements)")
+
+
+_BASES = (
+    BaseMethod("none", "reference", "no compensation: the nominal inverse-kinematics command "
+               "(Eq. 1) with the pretension rule"),
+    BaseMethod("geometric", "identification", "identify exit-point and zero-length errors from 50 "
+               "static measurements (Eq. 18-20, truncated SVD), then command inverse kinematics of "
+               "the identified model (the analytic reference)"),
+    _optimiser("issa", "identification as 'geometric', then per-point cable-length correction dl'' "
+               "by the Improved Sparrow Search Algorithm (Eq. 21-25), the paper's method"),
+    _optimiser("ssa", "as 'issa' with the original sparrow search (Xue & Shen 2020)"),
+    _optimiser("de", "as 'issa' with SciPy differential evolution"),
+    _optimiser("cmaes", "as 'issa' with CMA-ES (pycma ask/tell)"),
+    _optimiser("random", "as 'issa' with uniform random search"),
+    _optimiser("pso", "as 'issa' with particle swarm optimisation"),
+    _optimiser("lsq", "as 'issa' with scipy.optimize.least_squares on the residual vector"),
+    _agent("ppo", "Stable-Baselines3 PPO trained on the rig (every training step is a "
+           "measurement); its policy gives the correction per target"),
+    _agent("sac", "Stable-Baselines3 SAC, as 'ppo'"),
+    _agent("td3", "Stable-Baselines3 TD3, as 'ppo'"),
+    BaseMethod("best", "identification", "the project's strongest pipeline: elastostatic "
+               "identification (stretch, gravity, pretension, friction direction) from planned "
+               "measurements, direction-aware compensation", 40, "planned poses"),
+)
+REGISTRY: dict[str, BaseMethod] = {m.name: m for m in _BASES}
+LAYERS: dict[str, Layer] = {
+    "idw": Layer("idw", "grid-IDW in cable-length space (Eq. 26-29) on a G mm grid (G = 40, 20, 10 "
+                 "as in Section 4.4); the grid vertices are measured with the commands below it",
+                 "grid size G in mm"),
+}
+assert {m.name for m in _BASES if m.kind == "optimiser"} == set(optimizers.available())
+
+OPTIMISER_METHODS = tuple(m.name for m in _BASES if m.kind == "optimiser")
+RL_METHODS = tuple(m.name for m in _BASES if m.kind == "agent")
+BASE_METHODS = tuple(REGISTRY)
 GRID_SIZES_MM = (40, 20, 10)
 
-METHOD_HELP = {
-    "none": "no compensation: the nominal inverse-kinematics command (Eq. 1) with the pretension rule",
-    "geometric": "identify exit-point and zero-length errors from 50 static measurements (Eq. 18-20, "
-    "truncated SVD), then command inverse kinematics of the identified model (the analytic reference)",
-    "issa": "identification as 'geometric', then per-point cable-length correction dl'' by the "
-    "Improved Sparrow Search Algorithm (Eq. 21-25), the paper's method",
-    "ssa": "as 'issa' with the original sparrow search (Xue & Shen 2020)",
-    "de": "as 'issa' with SciPy differential evolution",
-    "cmaes": "as 'issa' with CMA-ES (pycma ask/tell)",
-    "random": "as 'issa' with uniform random search",
-    "pso": "as 'issa' with particle swarm optimisation",
-    "lsq": "as 'issa' with scipy.optimize.least_squares on the residual vector",
-    "ppo": "Stable-Baselines3 PPO trained on the rig (every training step is a measurement); its "
-    "policy gives the correction per target",
-    "sac": "Stable-Baselines3 SAC, as 'ppo'",
-    "td3": "Stable-Baselines3 TD3, as 'ppo'",
-    "best": "the project's strongest pipeline: elastostatic identification (stretch, gravity, "
-    "pretension, friction direction) from planned measurements, direction-aware compensation",
-    "X+idwG": "method X, then grid-IDW in cable-length space (Eq. 26-29) on a G mm grid "
-    "(G = 40, 20, 10 as in Section 4.4); the grid vertices are measured with X's commands",
-}
+
+def method_help() -> dict[str, str]:
+    """``name -> help`` for the CLI: every base method, then each layer as ``X+<prefix>G``."""
+    out = {m.name: m.help + (f" (default budget {m.budget} {m.budget_unit})" if m.budget else "")
+           for m in _BASES}
+    for layer in LAYERS.values():
+        out[f"X+{layer.prefix}G"] = f"method X, then {layer.help}; G: {layer.parameter}"
+    return out
+
+
+METHOD_HELP = method_help()
 
 DEFAULT_METHODS = (
-    "none",
-    "geometric",
-    "issa",
-    "ssa",
-    "de",
-    "cmaes",
-    "random",
-    "pso",
-    "lsq",
-    "ppo",
-    "sac",
-    "geometric+idw40",
-    "geometric+idw20",
-    "geometric+idw10",
-    "issa+idw40",
-    "issa+idw20",
-    "issa+idw10",
+    "none", "geometric", "issa", "ssa", "de", "cmaes", "random", "pso", "lsq", "ppo", "sac",
+    *(f"geometric+idw{g}" for g in GRID_SIZES_MM), *(f"issa+idw{g}" for g in GRID_SIZES_MM),
     "best",
 )
-QUICK_METHODS = ("none", "geometric", "issa", "ssa", "issa+idw40", "issa+idw20", "issa+idw10",
+QUICK_METHODS = ("none", "geometric", "issa", "ssa", *(f"issa+idw{g}" for g in GRID_SIZES_MM),
                  "best")
 DEFAULT_SEEDS = tuple(range(10))
 DEFAULT_SCENARIO = "li2023"
@@ -65,35 +119,47 @@ TRAJECTORIES = ("line", "circle")
 QUICK_TRAJECTORIES = ("line",)
 QUICK_SEEDS = (0, 1, 2)
 
-_NAME = re.compile(r"^(?P<base>[a-z0-9]+)(\+idw(?P<grid>\d+(\.\d+)?))?$")
+_LAYER = re.compile(r"\+(?P<prefix>[a-z]+)(?P<param>\d+(\.\d+)?)?")
 
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A parsed method name: the base compensator and the grid size of the IDW layer (or None)."""
+    """A parsed method name: its base method and its layers ``((prefix, parameter or None), ...)``."""
 
     name: str
     base: str
-    grid_mm: float | None
+    layers: tuple[tuple[str, float | None], ...] = ()
 
     @property
     def kind(self) -> str:
-        if self.base in OPTIMISER_METHODS:
-            return "optimiser"
-        if self.base in RL_METHODS:
-            return "rl"
-        return self.base
+        return REGISTRY[self.base].kind
+
+    @property
+    def grid_mm(self) -> float | None:
+        """The grid size of the IDW layer, or None without one."""
+        return next((p for prefix, p in self.layers if prefix == "idw"), None)
+
+
+def _unknown(name: str) -> ValueError:
+    layers = ", ".join(f"+{p}<{layer.parameter}>" for p, layer in LAYERS.items())
+    return ValueError(f"unknown method {name!r}; valid: {', '.join(BASE_METHODS)}, "
+                      f"each optionally followed by {layers}")
 
 
 def parse_method(name: str) -> MethodSpec:
-    """Parse ``name`` (e.g. ``"issa+idw10"``); unknown names raise ``ValueError`` listing the valid ones."""
-    m = _NAME.match(name.strip())
-    if not m or m.group("base") not in BASE_METHODS:
-        raise ValueError(
-            f"unknown method {name!r}; valid: {', '.join(BASE_METHODS)}, each optionally +idw<grid mm>"
-        )
-    grid = m.group("grid")
-    grid_mm = float(grid) if grid is not None else None
-    if grid_mm is not None and grid_mm <= 0:
-        raise ValueError(f"method {name!r}: the grid size must be > 0")
-    return MethodSpec(name=name.strip(), base=m.group("base"), grid_mm=grid_mm)
+    """Parse ``name`` (e.g. ``"issa+idw10"``); an unknown name raises ``ValueError`` listing the valid ones."""
+    text = name.strip()
+    base, _, rest = text.partition("+")
+    if base not in REGISTRY:
+        raise _unknown(name)
+    layers, pos, rest = [], 0, "+" + rest if rest else ""
+    while pos < len(rest):
+        m = _LAYER.match(rest, pos)
+        if not m or m.group("prefix") not in LAYERS:
+            raise _unknown(name)
+        param = float(m.group("param")) if m.group("param") is not None else None
+        if m.group("prefix") == "idw" and (param is None or param <= 0):
+            raise ValueError(f"method {name!r}: the grid size must be > 0")
+        layers.append((m.group("prefix"), param))
+        pos = m.end()
+    return MethodSpec(name=text, base=base, layers=tuple(layers))

@@ -26,6 +26,9 @@ from cdpm_env.model import kinematics
 from cdpm_env.task import targets
 from cdpm_env.compensation.idw import CableSpaceIDW
 
+#: Objective evaluations per target of the per-point problem (``solver=<optimizer name>``).
+DEFAULT_PER_POINT_BUDGET = 3000
+
 
 class CommandLayer(gym.Wrapper):
     """Base class of the compensators: calibrates on a new rig, then installs its commands."""
@@ -102,7 +105,7 @@ class GeometricCompensation(CommandLayer):
         points_mm: np.ndarray | None = None,
         points_seed: int = 2023,
         solver: str = "analytic",
-        budget: int = 3000,
+        budget: int = DEFAULT_PER_POINT_BUDGET,
         optimizer_seed: int = 0,
         shift_fraction: float = 0.0,
         objective: str = "consistent",
