@@ -18,8 +18,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from cdpm_env.sim.dynamics import DynamicSimulator
 from cdpm_env.model.mechanism import li2023
+from cdpm_env.sim.dynamics import DynamicSimulator
 
 
 def truth(seed: int = 0, friction_N: float = 2.0, radius_mm: float = 0.0) -> SimpleNamespace:

@@ -222,8 +222,8 @@ def compensation_problems(n_targets: int = 5, rig_seed: int = 0, scenario: str =
     o uniform in +-``shift_fraction`` x the bound (``default_rng([rig_seed, k])``), so its optimum
     sits well away from the origin. Imports ``cdpm_env`` lazily.
     """
-    from cdpm_env.envs.compensation import CompensationEnv
     from cdpm_env.compensation.layers import GeometricCompensation
+    from cdpm_env.envs.compensation import CompensationEnv
 
     env = GeometricCompensation(CompensationEnv(scenario=scenario, trajectory="line",
                                                 rig_seed=rig_seed))

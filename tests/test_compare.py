@@ -65,8 +65,8 @@ def test_cell_is_a_pure_function_of_its_spec():
 
 def test_cell_evaluation_equals_stepping_the_env():
     """The batched scoring protocol is the env stepped with zero actions (one run, same noise)."""
-    from cdpm_env.envs.compensation import CompensationEnv
     from cdpm_env.compensation.layers import GeometricCompensation
+    from cdpm_env.envs.compensation import CompensationEnv
 
     env = CompensationEnv(trajectory="line", rig_seed=5)
     layered = GeometricCompensation(env)

@@ -6,15 +6,14 @@ written out), not with the simulator's own helpers."""
 from __future__ import annotations
 
 import pickle
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from scipy.optimize import brentq, root
 
-from cdpm_env.sim.dynamics import DynamicSimulator
 from cdpm_env.model.mechanism import GRAVITY_M_S2, li2023
+from cdpm_env.sim.dynamics import DynamicSimulator
 
 MECH = li2023()
 MASS = MECH.mass_kg

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from cdpm_env.task import targets
 from cdpm_env.identify.elastostatic import ElastostaticModel, identify_elastostatic
-from cdpm_env.model.friction import play_operator
 from cdpm_env.identify.planning import nominal_commands, plan_measurements
+from cdpm_env.model.friction import play_operator
 from cdpm_env.sim.rig import Rig
 from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.task import targets
 
 
 def _noise_free():

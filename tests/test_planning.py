@@ -3,13 +3,13 @@
 import numpy as np
 
 from cdpm_env.identify.elastostatic import ElastostaticPrior
-from cdpm_env.model.mechanism import li2023
 from cdpm_env.identify.planning import (
     candidate_grid,
     compare_with_random,
     nominal_commands,
     plan_measurements,
 )
+from cdpm_env.model.mechanism import li2023
 
 
 def _logdet_fd(mech, commands):

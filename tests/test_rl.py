@@ -13,7 +13,6 @@ from stable_baselines3.common.env_checker import check_env
 
 import cdpm_env  # noqa: F401  (registers the ids)
 import optimizers
-from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.agents.sb3 import (
     ALGOS,
     DEFAULT_STEPS,
@@ -22,6 +21,7 @@ from cdpm_env.agents.sb3 import (
     RLAgent,
     TrainResult,
 )
+from cdpm_env.envs.compensation import CompensationEnv
 
 M = 4  # cables of the shipped scenarios
 
@@ -156,7 +156,7 @@ def test_tiny_ppo_beats_zero_action_on_geometric_only():
 
 
 def test_agents_have_their_own_registry():
-    import cdpm_env.agents as agents
+    from cdpm_env import agents
 
     assert agents.available() == sorted(ALGOS)
     assert not set(ALGOS) & set(optimizers.available())

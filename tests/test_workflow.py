@@ -7,17 +7,15 @@ import sys
 import numpy as np
 import pytest
 
-from cdpm_env.cli import calibrate
-from cdpm_env.cli import compensate
-from cdpm_env.task import metrics
-from cdpm_env.task import targets
+from cdpm_env.cli import calibrate, compensate
+from cdpm_env.cli.rigfiles import RigIOError, read_measured_csv, write_measured_csv
 from cdpm_env.compensation.elastostatic_layer import ElastostaticCompensation, compensated_commands
-from cdpm_env.identify.elastostatic import identify_elastostatic
 from cdpm_env.envs.compensation import CompensationEnv
+from cdpm_env.identify.elastostatic import identify_elastostatic
 from cdpm_env.identify.planning import nominal_commands, plan_measurements
 from cdpm_env.sim.rig import Rig
-from cdpm_env.cli.rigfiles import RigIOError, read_measured_csv, write_measured_csv
 from cdpm_env.sim.scenario import load_scenario, scenario_dir
+from cdpm_env.task import metrics, targets
 
 RIG_TOML = str(scenario_dir() / "li2023.toml")
 

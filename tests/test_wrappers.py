@@ -6,12 +6,6 @@ import numpy as np
 import pytest
 from gymnasium.utils import seeding
 
-from cdpm_env.envs.compensation import CompensationEnv
-from cdpm_env.identify.rigid import identify_rigid
-from cdpm_env.model.kinematics import inverse_kinematics
-from cdpm_env.sim.rig import Rig
-from cdpm_env.sim.scenario import load_scenario
-from cdpm_env.task.targets import line_p2p3, static_points, unique_vertices
 from cdpm_env.compensation.layers import (
     CorrectionProblem,
     GeometricCompensation,
@@ -20,6 +14,12 @@ from cdpm_env.compensation.layers import (
     correction_problems,
     path_order,
 )
+from cdpm_env.envs.compensation import CompensationEnv
+from cdpm_env.identify.rigid import identify_rigid
+from cdpm_env.model.kinematics import inverse_kinematics
+from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.task.targets import line_p2p3, static_points, unique_vertices
 
 LI = load_scenario("li2023")
 # only smooth errors: geometry, elasticity and gravity; no friction (no hysteresis)

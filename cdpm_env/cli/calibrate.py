@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap, identify_elastostatic
 from cdpm_env.cli.rigfiles import (
     atomic_write_text,
     identified_toml_text,
@@ -22,6 +21,7 @@ from cdpm_env.cli.rigfiles import (
     read_rig_toml,
     run_cli,
 )
+from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap, identify_elastostatic
 
 DEFAULT_NOISE_SIGMA_MM = 0.16
 

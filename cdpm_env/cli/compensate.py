@@ -13,9 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cdpm_env.cli.rigfiles import (
+    read_identified_toml,
+    read_trajectory_csv,
+    run_cli,
+    write_commands_csv,
+)
 from cdpm_env.compensation.elastostatic_layer import TENSION_REFERENCES, compensated_commands
 from cdpm_env.identify.elastostatic import DEFAULT_MIN_TENSION_N
-from cdpm_env.cli.rigfiles import read_identified_toml, read_trajectory_csv, run_cli, write_commands_csv
 
 
 def _parser() -> argparse.ArgumentParser:

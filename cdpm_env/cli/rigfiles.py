@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 import tomllib
 
-from cdpm_env.identify.elastostatic import ElastostaticIdentification, ElastostaticModel
 from cdpm_env.fileio import atomic_write
-from cdpm_env.model.mechanism import MECHANISM_KEYS, Mechanism
+from cdpm_env.identify.elastostatic import ElastostaticIdentification, ElastostaticModel
 from cdpm_env.identify.planning import nominal_commands
+from cdpm_env.model.mechanism import MECHANISM_KEYS, Mechanism
 from cdpm_env.sim.scenario import toml_value
 
 

@@ -21,15 +21,15 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
 from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     DEFAULT_MIN_TENSION_N,
     ElastostaticModel,
     identify_elastostatic,
 )
-from cdpm_env.model.friction import PlayState
 from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_measurements
-from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
+from cdpm_env.model.friction import PlayState
 
 TENSION_REFERENCES = ("calibration", "pretension")
 

@@ -21,10 +21,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cdpm_env.compensation.idw import CableSpaceIDW
 from cdpm_env.identify import rigid
 from cdpm_env.model import kinematics
 from cdpm_env.task import targets
-from cdpm_env.compensation.idw import CableSpaceIDW
 
 #: Objective evaluations per target of the per-point problem (``solver=<optimizer name>``).
 DEFAULT_PER_POINT_BUDGET = 3000

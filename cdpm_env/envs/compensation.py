@@ -22,9 +22,9 @@ import numpy as np
 from gymnasium import spaces
 
 from cdpm_env.model import kinematics
-from cdpm_env.task import targets
 from cdpm_env.sim.rig import Rig
 from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.task import targets
 
 OBS_ERROR_SCALE_MM = 10.0
 OBS_ERROR_BOUND = 100.0

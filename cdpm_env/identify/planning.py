@@ -38,7 +38,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpm_env.task import targets
 from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     ElastostaticModel,
@@ -48,6 +47,7 @@ from cdpm_env.identify.elastostatic import (
 )
 from cdpm_env.model.friction import PlayState
 from cdpm_env.model.mechanism import Mechanism
+from cdpm_env.task import targets
 
 SQUARE_HALF_MM = 260.0
 DEFAULT_GRID_MM = 20.0
