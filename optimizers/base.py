@@ -116,7 +116,6 @@ class BudgetedObjective:
         self.d = bounds.shape[0]
         self.budget = budget
         self.nfev = 0
-        self.ncalls = 0
         self.best_f = np.inf
         self.best_x: np.ndarray | None = None
         self._history: list[np.ndarray] = []
@@ -152,7 +151,6 @@ class BudgetedObjective:
                 f"fun: returned {'NaN' if np.isnan(f[r]) else '-inf'} at row {r} of the batch "
                 f"(x = {Xk[r].tolist()}); rows with NaN/-inf: {bad.tolist()}"
             )
-        self.ncalls += 1
         self.nfev += k
         if fj < self.best_f or self.best_x is None:
             self.best_f = float(fj)
@@ -265,7 +263,4 @@ class AskTellOptimizer(Optimizer):
 
     def _run(self, objective, bounds, rng, **options):
         state = self.make_state(bounds, objective.budget, rng, **options)
-        try:
-            return run_ask_tell(state, objective)
-        except BudgetExhausted:  # pragma: no cover - run_ask_tell checks first
-            return state.nit, "budget exhausted"
+        return run_ask_tell(state, objective)

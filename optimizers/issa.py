@@ -52,14 +52,12 @@ class ISSAState(SSAState):
         super().__init__(bounds, rng, budget, **options)
         self.omega_max = float(omega_max)
         self.omega_min = float(omega_min)
-        self.last_omega = np.nan
 
     def _producer_step(self, Xp, ranks):
         k = Xp.shape[0]
         R2, q = self.rng.random(2)
         Q = self.rng.standard_normal(k)
         omega = float(dynamic_weight(self.t, self.T, q, self.omega_max, self.omega_min))
-        self.last_omega = omega
         return issa_producer_update(Xp, self.best_x, omega, R2, Q, self.ST)
 
 

@@ -197,10 +197,14 @@ def test_issa_uses_eq23_weight_in_state():
     state = ISSAState(bounds, np.random.default_rng(3), 10**6, ST=1.0, iterations=50)
     for phase, X in drive(state, sphere, 1 + 2 * 40):
         if phase == "producers":
-            w = state.last_omega
+            old = state.pX[state._idx]
+            step = state.best_x - old
+            free = (np.abs(X) < 5) & (np.abs(step) > 1e-6)  # not clipped, weight observable
+            if not np.any(free):
+                continue
+            w = float(np.median((X - old)[free] / step[free]))  # the producers' one weight
             t = state.t
             lo = 0.9 - 0.5 * t / 50 - 0.5 * (1 - t / 50) ** 2
             hi = 0.9 - 0.5 * t / 50 + 0.5 * (1 - t / 50) ** 2
             assert lo - 1e-12 <= w <= hi + 1e-12
-            old = state.pX[state._idx]
             np.testing.assert_allclose(X, np.clip(old + w * (state.best_x - old), -5, 5))

@@ -505,13 +505,6 @@ class ElastostaticIdentification:
     noise_sigma_mm: float
     parameter_map: ParameterMap = field(repr=False)
 
-    def prediction_std(self, commands, start_state: PlayState | None = None) -> np.ndarray:
-        """Radial standard deviation (n,) mm of the predicted positions of ``commands``."""
-        _, J = self.model.sensitivity(commands, start_state)
-        Jx = J @ self.parameter_map.G
-        C = np.einsum("nik,kl,njl->nij", Jx, self.covariance, Jx)
-        return np.sqrt(np.maximum(C[:, 0, 0] + C[:, 1, 1], 0.0))
-
 
 def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism,
                          threshold: float = 0.25, max_terms: int = 4) -> str:
