@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from cdpm_env.compensation.layers import GeometricCompensation, GridIDWCompensation
+from cdpm_env.compensation.layers import CommandLayer, GeometricCompensation, GridIDWCompensation
 from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task import metrics
@@ -94,26 +94,19 @@ def build_env(spec: CellSpec):
     return env, layered
 
 
-def _evaluations(layered) -> int:
-    total = 0
-    e = layered
-    while hasattr(e, "env"):
-        for res in getattr(e, "optimization_results", []) or []:
-            total += int(res.nfev)
-        # model-based layers: the least-squares fit's model evaluations (cdpm_env.compensation.elastostatic_layer)
-        total += int(getattr(getattr(e, "identification", None), "nfev", 0) or 0)
-        e = e.env
-    return total
+def layer_reports(layered) -> tuple:
+    """The compensator layers' reports (:class:`cdpm_env.compensation.layers.LayerReport`),
+    innermost first; none for a bare env."""
+    return layered.reports() if isinstance(layered, CommandLayer) else ()
 
 
-def _first_layer_history(layered) -> list[float] | None:
-    e = layered
-    while hasattr(e, "env"):
-        results = getattr(e, "optimization_results", None)
-        if results:
-            n = min(len(r.history) for r in results)
-            return np.mean([np.asarray(r.history[:n]) for r in results], axis=0).tolist()
-        e = e.env
+def mean_history(reports) -> list[float] | None:
+    """The mean best-so-far curve of the per-point optimisations of the first layer that ran any
+    (truncated to the shortest), or None."""
+    for rep in reports:
+        if rep.histories:
+            n = min(len(h) for h in rep.histories)
+            return np.mean([np.asarray(h[:n]) for h in rep.histories], axis=0).tolist()
     return None
 
 
@@ -131,7 +124,8 @@ def evaluate(env, layered, n_runs: int, policy=None) -> tuple[np.ndarray, np.nda
     true = np.empty((n_runs, n, 2))
     tensions = np.empty((n, env.mechanism.m))
     if policy is None:
-        commands = env.nominal_commands_mm + env.feedforward_mm
+        commands = (layered.commands_mm if isinstance(layered, CommandLayer)
+                    else env.nominal_commands_mm)
         for r in range(n_runs):
             rig.reset()
             res = rig.execute(commands)
@@ -164,8 +158,9 @@ def run_cell(spec: CellSpec) -> dict:
         evaluations = steps
     layered.reset(seed=spec.seed)
     measurements = int(env.rig.measurements)
+    reports = layer_reports(layered)
     if method.kind != "agent":
-        evaluations = _evaluations(layered)
+        evaluations = sum(r.evaluations for r in reports)
     wall_s = time.perf_counter() - t0
 
     measured, true, tensions = evaluate(env, layered, spec.n_runs, policy)
@@ -189,7 +184,7 @@ def run_cell(spec: CellSpec) -> dict:
         "errors_xy_mm": errors.tolist(),
         "tensions_N": tensions.tolist(),
     }
-    history = _first_layer_history(layered)
+    history = mean_history(reports)
     if history is not None:
         record["history"] = history
     return record

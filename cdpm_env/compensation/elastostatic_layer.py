@@ -21,7 +21,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
+from cdpm_env.compensation.layers import CommandLayer, LayerCommands, _has_command_layer
 from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     DEFAULT_MIN_TENSION_N,
@@ -97,6 +97,7 @@ class ElastostaticCompensation(CommandLayer):
         noise_sigma_mm: float | None = None,
         pulley_radius_mm: float | None = None,
         tension_reference: str = "calibration",
+        calibrations: dict | None = None,
     ) -> None:
         if tension_reference not in TENSION_REFERENCES:
             raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
@@ -104,7 +105,7 @@ class ElastostaticCompensation(CommandLayer):
         self.tension_reference = tension_reference
         if _has_command_layer(env):
             raise ValueError("ElastostaticCompensation must be the innermost compensator layer")
-        super().__init__(env)
+        super().__init__(env, calibrations)
         if int(n_points) < 1:
             raise ValueError(f"n_points must be >= 1, got {n_points}")
         base = env.unwrapped
@@ -124,9 +125,16 @@ class ElastostaticCompensation(CommandLayer):
             sc.truth.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
         )
         self.plan = None
-        self.identification = None
-        self.model = None
-        self._cache: dict = {}
+
+    @property
+    def identification(self):
+        """The identification of the current rig (None before the first reset)."""
+        return None if self.calibration is None else self.calibration.state[0]
+
+    @property
+    def model(self) -> ElastostaticModel | None:
+        """The identified model of the current rig (None before the first reset)."""
+        return None if self.calibration is None else self.calibration.state[0].model
 
     def make_plan(self):
         """The measurement plan (computed once; it depends only on the nominal mechanism)."""
@@ -143,11 +151,15 @@ class ElastostaticCompensation(CommandLayer):
             )
         return self.plan
 
-    def calibrate(self, rig) -> None:
+    def measure(self, rig, targets_mm: np.ndarray, state):
+        """Measure the planned poses from the home pose and identify; state (identification,
+        home command)."""
+        if state is not None:
+            return state
         plan = self.make_plan()
         rig.reset()
         res = rig.execute(plan.commands_mm)
-        self.identification = identify_elastostatic(
+        identification = identify_elastostatic(
             rig.mechanism,
             plan.commands_mm,
             res.measured_mm,
@@ -157,21 +169,16 @@ class ElastostaticCompensation(CommandLayer):
             pulley_radius_mm=self.pulley_radius_mm,
             start_state=PlayState.at(rig.home_command_mm),
         )
-        self.model = self.identification.model
-        self._home = np.array(rig.home_command_mm)
-        self._cache = {}
+        return identification, np.array(rig.home_command_mm)
 
-    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
-        if self.model is None:
-            raise RuntimeError("ElastostaticCompensation: call reset() first (it calibrates)")
-        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
-        key = pts.tobytes()
-        if key not in self._cache:
-            self._cache[key] = compensated_commands(
-                self.model, pts, PlayState.at(self._home),
-                tension_reference=self.tension_reference, min_tension_N=self.min_tension_N,
-            )
-        return self._cache[key].copy()
+    def state_evaluations(self, state) -> int:
+        return int(state[0].nfev)
 
+    def compute(self, points_mm: np.ndarray, state) -> LayerCommands:
+        identification, home = state
+        return LayerCommands(compensated_commands(
+            identification.model, points_mm, PlayState.at(home),
+            tension_reference=self.tension_reference, min_tension_N=self.min_tension_N,
+        ), evaluations=0)
 
 __all__ = ["ElastostaticCompensation", "compensated_commands"]

@@ -1,11 +1,22 @@
 """Compensators as Gymnasium wrappers: layers of a command chain.
 
-Every layer answers ``command_for(points_mm) -> (n, m)`` drive lengths. The bare env answers with
-the nominal command (inverse kinematics on the design + pretension rule). A layer calibrates itself
-on the rig the first time it sees it (its measurements are counted by the rig, so they show in
-``info["measurements"]``), builds its own ``command_for`` on top of the layer below, and installs
-the difference from the nominal command as the env's feed-forward, so that a zero action executes
-the compensated command.
+Every layer answers ``command_for(points_mm) -> (n, m)`` drive lengths: the command of the layer
+below (the nominal command at the bottom of the chain, ``env.nominal_command``) with the layer's
+correction applied. At each reset a layer
+
+1. makes sure it is calibrated on the env's rig (:meth:`CommandLayer.measure`): a layer measures a
+   rig once, and keeps that calibration for the rig across episodes, trajectories
+   (``reset(options={"trajectory": ...})``) and new env objects of the same rig (the same
+   scenario content, rig seed and fidelity, :func:`rig_identity`; pass one layer's
+   ``calibrations`` to the next to share them). Its measurements are counted by the rig, so they
+   show in ``info["measurements"]``, and counted once in the layer's :class:`LayerReport`;
+2. computes the commands of the env's targets once (:meth:`CommandLayer.commands`, cached per
+   rig and point set) and installs them as the env's feed-forward, so that a zero action
+   executes the compensated command.
+
+What a layer spent (rig measurements, model or objective evaluations, optimisation histories)
+is in its :class:`LayerReport`; :meth:`CommandLayer.reports` gives the whole chain's, innermost
+first, and :attr:`CommandLayer.commands_mm` the commands the env executes at zero action.
 
 ``GridIDWCompensation(GeometricCompensation(env))`` is the paper's comprehensive method:
 the geometric layer sees the nominal commands and measures the rig with them; the grid layer sees
@@ -15,7 +26,9 @@ interpolated correction on top.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -30,44 +43,171 @@ from cdpm_env.task import targets
 DEFAULT_PER_POINT_BUDGET = 3000
 
 
+@dataclass(frozen=True)
+class LayerReport:
+    """What one compensator layer has spent on one rig (its whole life on that rig).
+
+    ``measurements``: rig measurements of its calibration (counted once per rig);
+    ``evaluations``: model or objective evaluations (identification fits, per-point
+    optimisations); ``histories``: the best-so-far history of every per-point optimisation, in
+    the order they ran.
+    """
+
+    layer: str
+    measurements: int
+    evaluations: int
+    histories: tuple[np.ndarray, ...] = ()
+
+
+@dataclass(frozen=True)
+class LayerCommands:
+    """A layer's answer for one point set: the commands (n, m) and what computing them cost."""
+
+    commands_mm: np.ndarray
+    evaluations: int = 0
+    histories: tuple[np.ndarray, ...] = ()
+
+
+@dataclass
+class RigCalibration:
+    """A layer's calibration on one rig: the fitted state and its costs so far."""
+
+    state: Any
+    measurements: int = 0
+    evaluations: int = 0
+    histories: list = field(default_factory=list)
+    commands: dict = field(default_factory=dict)  # points.tobytes() -> (n, m) commands
+
+
+def rig_identity(rig) -> str:
+    """A key that is equal for two rigs with the same hidden machine: the scenario's content, the
+    truth seed and the fidelity (not the noise stream, which only changes the measurements)."""
+    seed = rig.truth_seed
+    if isinstance(seed, np.random.SeedSequence):
+        seed = [str(seed.entropy), list(seed.spawn_key), seed.pool_size]
+    else:
+        seed = int(seed)
+    return json.dumps(
+        {"scenario": rig.scenario.to_mapping(), "truth_seed": seed, "fidelity": rig.fidelity,
+         "control_period_s": rig.control_period_s, "dynamic_mode": rig.dynamic_mode},
+        sort_keys=True, default=repr,
+    )
+
+
 class CommandLayer(gym.Wrapper):
-    """Base class of the compensators: calibrates on a new rig, then installs its commands."""
+    """Base class of the compensators: calibrates once per rig, then installs its commands.
 
-    def __init__(self, env: gym.Env) -> None:
+    Subclasses implement :meth:`measure` (spend rig measurements, return the calibration state)
+    and :meth:`compute` (the commands of a point set on a calibration state).
+    ``calibrations`` maps :func:`rig_identity` to the layer's :class:`RigCalibration`; give the
+    same mapping to a layer of the same configuration on a new env object of the same rig to
+    reuse its calibration.
+    """
+
+    def __init__(self, env: gym.Env, calibrations: dict | None = None) -> None:
         super().__init__(env)
-        self._calibrated_rig = None
-        self.calibration_measurements = 0
+        self.inner_layer = _command_layer_below(env)
+        self.calibrations: dict[str, RigCalibration] = {} if calibrations is None else calibrations
+        self.calibration: RigCalibration | None = None
+        self.commands_mm: np.ndarray | None = None
 
+    # --- what a subclass implements ------------------------------------------------------
+    def measure(self, rig, targets_mm: np.ndarray, state: Any) -> Any:  # pragma: no cover
+        """Measure ``rig`` as the layer needs for ``targets_mm``; return the calibration state.
+
+        ``state`` is the layer's state on this rig so far (``None`` the first time); a layer
+        that is calibrated returns it unchanged without measuring.
+        """
+        raise NotImplementedError
+
+    def compute(self, points_mm: np.ndarray, state: Any) -> LayerCommands:  # pragma: no cover
+        """The layer's commands for ``points_mm`` (n, 2) on the calibration ``state``."""
+        raise NotImplementedError
+
+    def state_evaluations(self, state: Any) -> int:
+        """Model evaluations spent by the calibration itself (e.g. a least-squares fit)."""
+        return 0
+
+    # --- the chain ---------------------------------------------------------------------------
     def inner_command_for(self, points_mm: np.ndarray) -> np.ndarray:
         """The command of the layer below (the nominal command at the bottom of the chain)."""
-        return self.env.get_wrapper_attr("command_for")(points_mm)
+        if self.inner_layer is None:
+            return self.env.unwrapped.nominal_command(points_mm)
+        return self.inner_layer.command_for(points_mm)
 
-    def command_for(self, points_mm: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    def _current(self) -> RigCalibration:
+        if self.calibration is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset() first (it calibrates on the rig)")
+        return self.calibration
 
-    def calibrate(self, rig) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        """This layer's commands (n, m) for ``points_mm``, computed once per rig and point set."""
+        cal = self._current()
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        key = pts.tobytes()
+        if key not in cal.commands:
+            out = self.compute(pts, cal.state)
+            cal.evaluations += int(out.evaluations)
+            cal.histories.extend(out.histories)
+            cal.commands[key] = out.commands_mm
+        return cal.commands[key].copy()
+
+    def calibrate_on(self, rig, targets_mm: np.ndarray) -> RigCalibration:
+        """This layer's calibration on ``rig``, measuring only what is missing for ``targets_mm``."""
+        key = rig_identity(rig)
+        cal = self.calibrations.get(key)
+        before = rig.measurements
+        state = self.measure(rig, targets_mm, None if cal is None else cal.state)
+        spent = rig.measurements - before
+        if cal is None:
+            cal = self.calibrations[key] = RigCalibration(state, evaluations=self.state_evaluations(state))
+        elif state is not cal.state:
+            cal.state = state
+            cal.evaluations += self.state_evaluations(state)
+        cal.measurements += spent
+        if spent:
+            rig.reset()  # the episode starts from the home pose
+        self.calibration = cal
+        return cal
+
+    @property
+    def calibration_measurements(self) -> int:
+        """Rig measurements this layer spent calibrating on the current rig."""
+        return 0 if self.calibration is None else self.calibration.measurements
+
+    @property
+    def report(self) -> LayerReport:
+        """What this layer has spent on the current rig."""
+        cal = self._current()
+        return LayerReport(type(self).__name__, cal.measurements, cal.evaluations,
+                           tuple(cal.histories))
+
+    def reports(self) -> tuple[LayerReport, ...]:
+        """The reports of the whole chain of compensator layers, innermost first."""
+        below = () if self.inner_layer is None else self.inner_layer.reports()
+        return (*below, self.report)
 
     def reset(self, **kwargs) -> tuple[Any, dict]:
         obs, info = self.env.reset(**kwargs)
         base = self.env.unwrapped
-        if self._calibrated_rig is not base.rig:
-            before = base.rig.measurements
-            self.calibrate(base.rig)
-            self.calibration_measurements = base.rig.measurements - before
-            base.rig.reset()
-            self._calibrated_rig = base.rig
-        base.feedforward_mm = self.command_for(base.targets_mm) - base.nominal_commands_mm
+        self.calibrate_on(base.rig, base.targets_mm)
+        self.commands_mm = self.command_for(base.targets_mm)
+        base.feedforward_mm = self.commands_mm - base.nominal_commands_mm
         info["measurements"] = int(base.rig.measurements)
         return obs, info
 
 
-def _has_command_layer(env: gym.Env) -> bool:
+def _command_layer_below(env: gym.Env) -> CommandLayer | None:
+    """The nearest compensator layer inside ``env`` (through other wrappers), or None."""
     while isinstance(env, gym.Wrapper):
         if isinstance(env, CommandLayer):
-            return True
+            return env
         env = env.env
-    return False
+    return None
+
+
+def _has_command_layer(env: gym.Env) -> bool:
+    return _command_layer_below(env) is not None
 
 
 class GeometricCompensation(CommandLayer):
@@ -110,10 +250,11 @@ class GeometricCompensation(CommandLayer):
         shift_fraction: float = 0.0,
         objective: str = "consistent",
         identify_kwargs: dict | None = None,
+        calibrations: dict | None = None,
     ) -> None:
         if _has_command_layer(env):
             raise ValueError("GeometricCompensation must be the innermost compensator layer")
-        super().__init__(env)
+        super().__init__(env, calibrations)
         if points_mm is None:
             if n_points < 1:
                 raise ValueError(f"n_points must be >= 1, got {n_points}")
@@ -129,61 +270,65 @@ class GeometricCompensation(CommandLayer):
             raise ValueError(f"objective must be 'consistent' or 'paper', got {objective!r}")
         self.objective = objective
         self.identify_kwargs = dict(identify_kwargs or {})
-        self.identification = None
-        self.model = None
-        self.optimization_results: list = []
-        self._cache: dict = {}
 
-    def calibrate(self, rig) -> None:
+    @property
+    def identification(self) -> rigid.GeometricIdentification | None:
+        """The identification of the current rig (None before the first reset)."""
+        return None if self.calibration is None else self.calibration.state
+
+    @property
+    def model(self):
+        """The identified rigid model of the current rig (None before the first reset)."""
+        return None if self.calibration is None else self.calibration.state.model
+
+    def measure(self, rig, targets_mm: np.ndarray, state):
+        if state is not None:
+            return state
         base = self.env.unwrapped
         commands = base.nominal_command(self.points_mm)
         res = rig.execute(commands)
         lengths = base.mechanism.geometric_from_command(commands)
-        self.identification = rigid.identify_rigid(
-            base.mechanism, lengths, res.measured_mm, **self.identify_kwargs
-        )
-        self.model = self.identification.model
-        self._cache = {}
+        return rigid.identify_rigid(base.mechanism, lengths, res.measured_mm, **self.identify_kwargs)
 
-    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
-        if self.model is None:
-            raise RuntimeError("GeometricCompensation: call reset() first (it calibrates on the rig)")
+    def compute(self, points_mm: np.ndarray, state) -> LayerCommands:
         mech = self.env.unwrapped.mechanism
-        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        model = state.model
         if self.solver == "analytic":
-            return mech.command_from_geometric(consistent_lengths(self.model, mech.anchors_mm, pts))
+            lengths = consistent_lengths(model, mech.anchors_mm, points_mm)
+            return LayerCommands(mech.command_from_geometric(lengths))
         if self.solver == "ik":
-            return mech.command_from_geometric(self.model.lengths_for(pts))
-        key = pts.tobytes()
-        if key not in self._cache:
-            self._cache[key] = self._optimised_lengths(pts)
-        return mech.command_from_geometric(self._cache[key])
+            return LayerCommands(mech.command_from_geometric(model.lengths_for(points_mm)))
+        lengths, results = self._optimised_lengths(model, points_mm)
+        return LayerCommands(mech.command_from_geometric(lengths),
+                             evaluations=sum(int(r.nfev) for r in results),
+                             histories=tuple(r.history for r in results))
 
-    def per_point_problems(self, points_mm: np.ndarray) -> list[CorrectionProblem]:
+    def per_point_problems(self, points_mm: np.ndarray, model=None) -> list[CorrectionProblem]:
         """The per-point problems of Eq. 21-25 on the identified model, one per target."""
         base = self.env.unwrapped
         weight = 1.0 if self.objective == "consistent" else 0.0
         return correction_problems(
-            self.model, base.mechanism.anchors_mm, points_mm, base.max_correction_mm, weight
+            self.model if model is None else model, base.mechanism.anchors_mm, points_mm,
+            base.max_correction_mm, weight,
         )
 
-    def _optimised_lengths(self, pts: np.ndarray) -> np.ndarray:
+    def _optimised_lengths(self, model, pts: np.ndarray) -> tuple[np.ndarray, list]:
         import optimizers
 
         opt = optimizers.get(self.solver)
-        problems = self.per_point_problems(pts)
+        problems = self.per_point_problems(pts, model)
         rng = np.random.default_rng(self.optimizer_seed)
         seeds = rng.integers(2**63 - 1, size=len(problems))
         out = np.empty((len(pts), self.env.unwrapped.mechanism.m))
-        self.optimization_results = []
+        results = []
         bound = self.env.unwrapped.max_correction_mm
         shifts = rng.uniform(-1, 1, size=out.shape) * self.shift_fraction * bound
         for i, (prob, s) in enumerate(zip(problems, seeds)):
             shifted = prob.shifted(shifts[i])
             res = opt.minimize(shifted, shifted.bounds, self.budget, int(s))
-            self.optimization_results.append(res)
+            results.append(res)
             out[i] = prob.lengths_mm + res.x + shifts[i]
-        return out
+        return out, results
 
 
 class CorrectionProblem:
@@ -314,7 +459,8 @@ class GridIDWCompensation(CommandLayer):
     """Cable-length-space grid interpolation compensation (Eq. 26-29) on top of the layer below.
 
     At the first reset on a rig it measures the vertices of the ``grid_mm`` square cells that
-    contain the env's targets, commanded with the layer below's commands, and from then on adds the
+    contain the env's targets, commanded with the layer below's commands (at a reset with new
+    targets, only the vertices not measured yet on that rig), and from then on adds the
     inverse-distance-weighted correction (Eq. 27-28, d_K = ||l_tK - l||^2, r = ``power``) to the
     layer below's command (Eq. 29). ``order="path"`` (default) measures the vertices cell by cell
     along the trajectory (:func:`path_order`), ``"raster"`` row by row; with pulley friction the
@@ -322,41 +468,58 @@ class GridIDWCompensation(CommandLayer):
     """
 
     def __init__(
-        self, env: gym.Env, grid_mm: float = 10.0, power: float = 1.0, order: str = "path"
+        self, env: gym.Env, grid_mm: float = 10.0, power: float = 1.0, order: str = "path",
+        calibrations: dict | None = None,
     ) -> None:
         if not (np.isfinite(grid_mm) and grid_mm > 0):
             raise ValueError(f"grid_mm must be finite and > 0, got {grid_mm}")
         if order not in ("path", "raster"):
             raise ValueError(f"order must be 'path' or 'raster', got {order!r}")
-        super().__init__(env)
+        super().__init__(env, calibrations)
         self.grid_mm = float(grid_mm)
         self.power = float(power)
         self.order = order
-        self.interpolator: CableSpaceIDW | None = None
 
-    def calibrate(self, rig) -> None:
-        base = self.env.unwrapped
-        vertices, index = targets.unique_vertices(base.targets_mm, self.grid_mm)
+    @property
+    def interpolator(self) -> CableSpaceIDW | None:
+        """The measured grid of the current rig (None before the first reset)."""
+        return None if self.calibration is None else self.calibration.state
+
+    def measure(self, rig, targets_mm: np.ndarray, state: CableSpaceIDW | None) -> CableSpaceIDW:
+        """Measure the vertices of the targets' cells that are not measured yet on this rig."""
+        vertices, index = targets.unique_vertices(targets_mm, self.grid_mm)
         if self.order == "path":
-            vertices = vertices[path_order(base.targets_mm, vertices, index)]
+            vertices = vertices[path_order(targets_mm, vertices, index)]
+        if state is not None:
+            known = {tuple(v) for v in np.round(state.vertices_mm / self.grid_mm).astype(np.int64)}
+            ij = np.round(vertices / self.grid_mm).astype(np.int64)
+            vertices = vertices[[tuple(v) not in known for v in ij]]
+            if len(vertices) == 0:
+                return state
         res = rig.execute(self.inner_command_for(vertices))
-        self.interpolator = CableSpaceIDW(
-            base.mechanism.anchors_mm, self.grid_mm, vertices, res.measured_mm, self.power
+        reached = res.measured_mm
+        if state is not None:
+            vertices = np.concatenate([state.vertices_mm, vertices])
+            reached = np.concatenate([state.reached_mm, reached])
+        return CableSpaceIDW(
+            self.env.unwrapped.mechanism.anchors_mm, self.grid_mm, vertices, reached, self.power
         )
 
-    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
-        if self.interpolator is None:
-            raise RuntimeError("GridIDWCompensation: call reset() first (it measures the grid)")
+    def compute(self, points_mm: np.ndarray, state: CableSpaceIDW) -> LayerCommands:
         mech = self.env.unwrapped.mechanism
-        correction = mech.command_from_geometric(self.interpolator.correction_mm(points_mm))
-        return self.inner_command_for(points_mm) + correction
+        correction = mech.command_from_geometric(state.correction_mm(points_mm))
+        return LayerCommands(self.inner_command_for(points_mm) + correction)
 
 
 __all__: Sequence[str] = [
     "CommandLayer",
+    "LayerCommands",
+    "LayerReport",
+    "RigCalibration",
     "CorrectionProblem",
     "GeometricCompensation",
     "GridIDWCompensation",
     "consistent_lengths",
     "correction_problems",
+    "rig_identity",
 ]

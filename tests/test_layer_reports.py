@@ -1,0 +1,88 @@
+"""Compensator layers (issue #10, item 4): one calibration per rig, reports of what they spent."""
+
+import numpy as np
+
+import optimizers
+from cdpm_env.compensation.layers import (
+    GeometricCompensation,
+    GridIDWCompensation,
+    consistent_lengths,
+    correction_problems,
+)
+from cdpm_env.envs.compensation import CompensationEnv
+from cdpm_env.task.targets import line_p2p3, unique_vertices
+
+N_STATIC = 50
+
+
+def _vertex_keys(points, grid_mm):
+    return {tuple(v) for v in np.round(unique_vertices(points, grid_mm)[0] / grid_mm).astype(int)}
+
+
+def test_a_new_env_of_the_same_rig_reuses_the_calibration():
+    first = GeometricCompensation(CompensationEnv(rig_seed=4, trajectory="line"))
+    first.reset(seed=0)
+    assert first.unwrapped.rig.measurements == N_STATIC
+    # a new env object of the same rig (same scenario content and rig seed), another trajectory
+    second = GeometricCompensation(CompensationEnv(rig_seed=4, trajectory="circle"),
+                                   calibrations=first.calibrations)
+    second.reset(seed=1)
+    assert second.unwrapped.rig.measurements == 0  # nothing measured again
+    assert second.identification is first.identification
+    assert second.report.measurements == N_STATIC  # counted once, where they were spent
+    mech = second.unwrapped.mechanism
+    expected = mech.command_from_geometric(
+        consistent_lengths(first.model, mech.anchors_mm, second.unwrapped.targets_mm))
+    np.testing.assert_array_equal(second.commands_mm, expected)
+    # another rig seed is another machine
+    third = GeometricCompensation(CompensationEnv(rig_seed=5), calibrations=first.calibrations)
+    third.reset(seed=0)
+    assert third.unwrapped.rig.measurements == N_STATIC
+    assert len(first.calibrations) == 2
+
+
+def test_grid_layer_measures_only_the_new_vertices_of_a_new_trajectory():
+    grid_mm = 40.0
+    line = GridIDWCompensation(CompensationEnv(rig_seed=2, trajectory="line"), grid_mm=grid_mm)
+    line.reset(seed=0)
+    n_line = len(_vertex_keys(line_p2p3(), grid_mm))
+    assert line.report.measurements == n_line
+    circle = GridIDWCompensation(CompensationEnv(rig_seed=2, trajectory="circle"),
+                                 grid_mm=grid_mm, calibrations=line.calibrations)
+    circle.reset(seed=0)
+    targets = circle.unwrapped.targets_mm
+    new = _vertex_keys(targets, grid_mm) - _vertex_keys(line_p2p3(), grid_mm)
+    assert 0 < len(new) < len(_vertex_keys(targets, grid_mm))
+    assert circle.unwrapped.rig.measurements == len(new)
+    assert circle.report.measurements == n_line + len(new)
+    # every cell of both trajectories is interpolable on the one measured grid
+    assert len(circle.interpolator.vertices_mm) == n_line + len(new)
+    circle.command_for(line_p2p3())
+
+
+def test_reports_count_every_per_point_optimisation_once():
+    budget = 60
+    env = GridIDWCompensation(
+        GeometricCompensation(CompensationEnv(rig_seed=1), solver="random", budget=budget),
+        grid_mm=40.0,
+    )
+    env.reset(seed=0)
+    geo_report, grid_report = env.reports()
+    n_targets = len(env.unwrapped.targets_mm)
+    n_vertices = len(unique_vertices(env.unwrapped.targets_mm, 40.0)[0])
+    # the geometric layer solved one problem per target and one per vertex the grid measured
+    assert len(geo_report.histories) == n_targets + n_vertices
+    assert geo_report.evaluations == budget * (n_targets + n_vertices)
+    assert (geo_report.measurements, grid_report.measurements) == (N_STATIC, n_vertices)
+    assert grid_report.evaluations == 0 and grid_report.histories == ()
+    # the first history is the optimiser's run on the first target's problem, redone by hand
+    problem = correction_problems(env.env.model, env.unwrapped.mechanism.anchors_mm,
+                                  env.unwrapped.targets_mm[:1], env.unwrapped.max_correction_mm)[0]
+    seed = int(np.random.default_rng(0).integers(2**63 - 1, size=n_targets)[0])
+    res = optimizers.get("random").minimize(problem, problem.bounds, budget, seed)
+    np.testing.assert_array_equal(geo_report.histories[0], res.history)
+    # a second episode computes nothing again
+    env.reset()
+    again = env.reports()
+    assert [(r.measurements, r.evaluations, len(r.histories)) for r in again] == [
+        (r.measurements, r.evaluations, len(r.histories)) for r in (geo_report, grid_report)]
