@@ -444,7 +444,7 @@ def _paper_section(records, out_dir) -> str | None:
         if fn is None:
             return None
         return fn(list(records), Path(out_dir))
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - the rest of the report must still be written
         warnings.warn(f"report: experiments.paper.paper_section failed: {exc!r}", stacklevel=2)
         tb = "".join(traceback.format_exception_only(type(exc), exc)).strip()
         return f"## Paper reproduction\n\n_The paper section failed: `{tb}`._\n"

@@ -75,7 +75,7 @@ def paired_wilcoxon(a: Mapping[Any, float], b: Mapping[Any, float]) -> dict:
             warnings.simplefilter("ignore")
             res = wilcoxon(d, zero_method="wilcox", alternative="two-sided")
         stat, p = float(res.statistic), float(res.pvalue)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - reported, never raised
         out["reason"] = f"scipy.stats.wilcoxon failed: {type(exc).__name__}: {exc}"
         return out
     if not (math.isfinite(stat) and math.isfinite(p)):

@@ -513,12 +513,12 @@ class GridIDWCompensation(CommandLayer):
 
 __all__: Sequence[str] = [
     "CommandLayer",
-    "LayerCommands",
-    "LayerReport",
-    "RigCalibration",
     "CorrectionProblem",
     "GeometricCompensation",
     "GridIDWCompensation",
+    "LayerCommands",
+    "LayerReport",
+    "RigCalibration",
     "consistent_lengths",
     "correction_problems",
     "rig_identity",

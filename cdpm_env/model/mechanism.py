@@ -25,7 +25,7 @@ GRAVITY_M_S2 = 9.81
 def check_table_keys(where: str, table: Any, keys: tuple[str, ...]) -> None:
     """Raise ``ValueError`` naming the table unless ``table`` is a mapping with exactly ``keys``."""
     if not isinstance(table, Mapping):
-        raise ValueError(f"{where} must be a table, got {type(table).__name__}")
+        raise ValueError(f"{where} must be a table, got {type(table).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
     unknown = sorted(set(table) - set(keys))
     if unknown:
         raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(keys)}")

@@ -69,7 +69,7 @@ def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.
     if isinstance(truth_seed, (bool, np.bool_)) or not isinstance(
         truth_seed, (int, np.integer, np.random.SeedSequence)
     ):
-        raise ValueError(f"truth_seed must be an int or a SeedSequence, got {truth_seed!r}")
+        raise ValueError(f"truth_seed must be an int or a SeedSequence, got {truth_seed!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
     ss = (
         truth_seed
         if isinstance(truth_seed, np.random.SeedSequence)

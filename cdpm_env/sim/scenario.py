@@ -90,7 +90,7 @@ def toml_value(v: Any) -> str:
 
 def _number(where: str, key: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{where} {key} must be a number, got {value!r}")
+        raise ValueError(f"{where} {key} must be a number, got {value!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
     v = float(value)
     if not np.isfinite(v):
         raise ValueError(f"{where} {key} must be finite, got {v}")
@@ -167,10 +167,10 @@ class Scenario:
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"name must be a non-empty string, got {self.name!r}")
         if not isinstance(self.description, str):
-            raise ValueError(f"description must be a string, got {self.description!r}")
+            raise ValueError(f"description must be a string, got {self.description!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
         for attr, cls in (("mechanism", Mechanism), ("truth", TruthSpec), ("sensor", SensorSpec)):
             if not isinstance(getattr(self, attr), cls):
-                raise ValueError(f"{attr} must be a {cls.__name__}")
+                raise ValueError(f"{attr} must be a {cls.__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
         if self.truth.pulley_radius_mm > 0:
             d = np.hypot(*self.mechanism.anchors_mm.T)
             if np.any(d <= self.truth.pulley_radius_mm):
@@ -187,7 +187,7 @@ class Scenario:
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "scenario") -> Scenario:
         if not isinstance(data, Mapping):
-            raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")
+            raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
         unknown = sorted(set(data) - set(TOP_KEYS))
         if unknown:
             raise ValueError(f"{where} has unknown key(s) {unknown}; allowed: {list(TOP_KEYS)}")
@@ -303,7 +303,7 @@ class RigTruth:
 def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
     """Draw the hidden truth of ``scenario`` from ``rng`` in the documented fixed order."""
     if not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
     mech, spec = scenario.mechanism, scenario.truth
     m = mech.m
     z_anchor = rng.standard_normal((m, 2))
