@@ -14,12 +14,16 @@ from collections.abc import Callable
 
 from optimizers.base import (
     DEFAULT_BUDGET,
+    STATUS_MESSAGES,
+    SUCCESS_STATUSES,
     AskTell,
     AskTellOptimizer,
     BudgetedObjective,
     BudgetExhausted,
     Optimizer,
     OptimizeResult,
+    Status,
+    Stop,
     run_ask_tell,
 )
 from optimizers.cmaes import CMAES
@@ -68,6 +72,8 @@ __all__ = [
     "ISSA",
     "PSO",
     "SSA",
+    "STATUS_MESSAGES",
+    "SUCCESS_STATUSES",
     "AskTell",
     "AskTellOptimizer",
     "BudgetExhausted",
@@ -77,6 +83,8 @@ __all__ = [
     "OptimizeResult",
     "Optimizer",
     "RandomSearch",
+    "Status",
+    "Stop",
     "available",
     "get",
     "register",

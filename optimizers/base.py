@@ -18,8 +18,10 @@ Population methods only write their update rules as an :class:`AskTell` state (`
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable
+import enum
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 
@@ -34,6 +36,47 @@ class BudgetExhausted(Exception):
     """Raised by :class:`BudgetedObjective` when asked to evaluate past the budget."""
 
 
+class Status(enum.IntEnum):
+    """Why a run stopped (``OptimizeResult.status``); the messages are :data:`STATUS_MESSAGES`."""
+
+    CONVERGED = 0  #: the method's own convergence criterion was met (a tolerance)
+    SCHEDULE_DONE = 1  #: the method finished its own iteration schedule
+    BUDGET_EXHAUSTED = 2  #: the evaluation budget ran out
+    BATCH_TRUNCATED = 3  #: the budget ran out inside a batch, which was not told to the method
+
+
+#: One message per status, as ``scipy.optimize`` keeps them in one table.
+STATUS_MESSAGES: Mapping[Status, str] = MappingProxyType({
+    Status.CONVERGED: "converged: the method's own stopping criterion was met",
+    Status.SCHEDULE_DONE: "the method's iteration schedule is complete",
+    Status.BUDGET_EXHAUSTED: "the evaluation budget is exhausted",
+    Status.BATCH_TRUNCATED: "the evaluation budget is exhausted (the last batch was truncated)",
+})
+
+#: The statuses in which the method stopped on its own terms (``OptimizeResult.success``); running
+#: out of budget is not one, as scipy's ``maxiter``/``maxfev`` are not.
+SUCCESS_STATUSES = frozenset({Status.CONVERGED, Status.SCHEDULE_DONE})
+
+
+@dataclass(frozen=True)
+class Stop:
+    """A structured stop reason: the :class:`Status` and the criteria that fired with their
+    values, as pycma's ``es.stop()`` dict (e.g. ``{"tolfun": 1e-11}``, ``{"iterations": 500}``,
+    ``{"budget": 1000}``)."""
+
+    status: Status
+    criteria: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "status", Status(self.status))
+        object.__setattr__(self, "criteria", dict(self.criteria))
+
+    @classmethod
+    def budget(cls, budget: int, truncated: bool = False) -> Stop:
+        return cls(Status.BATCH_TRUNCATED if truncated else Status.BUDGET_EXHAUSTED,
+                   {"budget": int(budget)})
+
+
 @dataclass(frozen=True)
 class OptimizeResult:
     """Outcome of one ``minimize`` call.
@@ -45,7 +88,10 @@ class OptimizeResult:
     nfev : number of objective evaluations (rows ``fun`` saw), ``<= budget``.
     history : (nfev,) best-so-far value after every evaluation (monotone non-increasing).
     nit : iterations (generations) of the method.
-    message : why it stopped.
+    status : why it stopped, a :class:`Status`.
+    success : whether it stopped on its own terms (:data:`SUCCESS_STATUSES`).
+    message : ``STATUS_MESSAGES[status]``.
+    stop : the criteria that fired, with their values (pycma style, see :class:`Stop`).
     name : registry name of the method.
     """
 
@@ -54,8 +100,17 @@ class OptimizeResult:
     nfev: int
     history: np.ndarray = field(repr=False)
     nit: int = 0
-    message: str = ""
+    status: Status = Status.BUDGET_EXHAUSTED
+    stop: Mapping[str, object] = field(default_factory=dict)
     name: str = ""
+
+    @property
+    def success(self) -> bool:
+        return self.status in SUCCESS_STATUSES
+
+    @property
+    def message(self) -> str:
+        return STATUS_MESSAGES[self.status]
 
 
 # ----------------------------------------------------------------------------- validation
@@ -164,7 +219,7 @@ class BudgetedObjective:
             return np.empty(0)
         return np.minimum.accumulate(np.concatenate(self._history))
 
-    def result(self, name: str, nit: int, message: str) -> OptimizeResult:
+    def result(self, name: str, nit: int, stop: Stop) -> OptimizeResult:
         if self.best_x is None:
             raise RuntimeError(f"{name}: no evaluation was made")
         hist = self.history
@@ -172,8 +227,8 @@ class BudgetedObjective:
         x = self.best_x.copy()
         x.setflags(write=False)
         return OptimizeResult(
-            x=x, fun=self.best_f, nfev=self.nfev, history=hist, nit=nit, message=message,
-            name=name,
+            x=x, fun=self.best_f, nfev=self.nfev, history=hist, nit=nit, status=stop.status,
+            stop=stop.criteria, name=name,
         )
 
 
@@ -181,10 +236,13 @@ class BudgetedObjective:
 
 
 class AskTell(abc.ABC):
-    """State of a population method: ``ask`` a batch, ``tell`` its values, until ``stop``."""
+    """State of a population method: ``ask`` a batch, ``tell`` its values, until ``stop``.
+
+    When ``stop()`` turns true, ``stop_reason`` says why (default: the schedule is complete).
+    """
 
     nit: int = 0
-    message: str = ""
+    stop_reason: Stop | None = None
 
     @abc.abstractmethod
     def ask(self) -> np.ndarray:
@@ -199,21 +257,21 @@ class AskTell(abc.ABC):
         return False
 
 
-def run_ask_tell(state: AskTell, objective: BudgetedObjective) -> tuple[int, str]:
-    """Drive ``state`` under ``objective``'s budget; return ``(nit, message)``.
+def run_ask_tell(state: AskTell, objective: BudgetedObjective) -> tuple[int, Stop]:
+    """Drive ``state`` under ``objective``'s budget; return ``(nit, stop reason)``.
 
     A batch that would cross the budget is truncated by the objective and not told (a partial
     population would break most update rules); its evaluations still count and are recorded.
     """
     while not state.stop():
         if objective.remaining <= 0:
-            return state.nit, "budget exhausted"
+            return state.nit, Stop.budget(objective.budget)
         X = state.ask()
         f = objective(X)
         if f.shape[0] < X.shape[0]:
-            return state.nit, "budget exhausted (last batch truncated)"
+            return state.nit, Stop.budget(objective.budget, truncated=True)
         state.tell(X, f)
-    return state.nit, state.message or "schedule finished"
+    return state.nit, state.stop_reason or Stop(Status.SCHEDULE_DONE, {"iterations": state.nit})
 
 
 # ------------------------------------------------------------------------------ optimiser
@@ -241,13 +299,13 @@ class Optimizer(abc.ABC):
                                  else budget)
         rng = as_generator(seed)
         objective = BudgetedObjective(fun, b, budget)
-        nit, message = self._run(objective, b, rng, **options)
-        return objective.result(self.name, nit, message)
+        nit, stop = self._run(objective, b, rng, **options)
+        return objective.result(self.name, nit, stop)
 
     @abc.abstractmethod
     def _run(self, objective: BudgetedObjective, bounds: np.ndarray, rng: np.random.Generator,
-             **options) -> tuple[int, str]:
-        """Spend (part of) ``objective``'s budget; return ``(nit, message)``."""
+             **options) -> tuple[int, Stop]:
+        """Spend (part of) ``objective``'s budget; return ``(nit, stop reason)``."""
 
     def __repr__(self) -> str:
         return f"<optimizer {self.name!r}>"

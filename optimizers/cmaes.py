@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from optimizers.base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer, Status, Stop
 
 
 class CMAState(AskTell):
@@ -51,7 +51,9 @@ class CMAState(AskTell):
     def stop(self):
         s = self.es.stop()
         if s:
-            self.message = "pycma stop: " + ", ".join(f"{k}={v}" for k, v in s.items())
+            # pycma's own dict; its maxfevals is our budget, every other entry a convergence test
+            status = Status.BUDGET_EXHAUSTED if set(s) == {"maxfevals"} else Status.CONVERGED
+            self.stop_reason = Stop(status, dict(s))
         return bool(s)
 
 

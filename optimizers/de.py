@@ -15,7 +15,7 @@ import math
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from optimizers.base import BudgetExhausted, Optimizer
+from optimizers.base import BudgetExhausted, Optimizer, Status, Stop
 
 
 class DifferentialEvolution(Optimizer):
@@ -46,6 +46,8 @@ class DifferentialEvolution(Optimizer):
                 mutation=mutation, recombination=recombination, rng=rng.spawn(1)[0],
                 polish=False, init=init, updating="deferred", vectorized=True,
             )
-            return int(res.nit), str(res.message)
         except BudgetExhausted:
-            return max(0, generations - 1), "budget exhausted"
+            return max(0, generations - 1), Stop.budget(objective.budget, truncated=True)
+        if res.success:  # scipy's population-spread test (tol, atol)
+            return int(res.nit), Stop(Status.CONVERGED, {"tol": tol})
+        return int(res.nit), Stop(Status.SCHEDULE_DONE, {"maxiter": maxiter})

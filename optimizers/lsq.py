@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from optimizers.base import BudgetExhausted, Optimizer
+from optimizers.base import BudgetExhausted, Optimizer, Status, Stop
 
 
 class LeastSquares(Optimizer):
@@ -74,10 +74,10 @@ class LeastSquares(Optimizer):
                 raise BudgetExhausted
             return ((cache["R"] - r0[None, :]) / h[:, None]).T
 
-        nit, message = 0, "converged"
+        nit, stop = 0, None
         for k in range(int(restarts) + 1):
             if objective.remaining <= 0:
-                message = "budget exhausted"
+                stop = Stop.budget(objective.budget)
                 break
             start = (low + (high - low) * rng.random(d)) if (k > 0 or x0 is None) else \
                 np.clip(np.asarray(x0, dtype=np.float64), low, high)
@@ -87,8 +87,20 @@ class LeastSquares(Optimizer):
                     method="trf", ftol=ftol, xtol=xtol, gtol=gtol, max_nfev=objective.remaining,
                 )
                 nit += int(res.nfev)
-                message = str(res.message)
+                stop = _least_squares_stop(res.status, objective.budget, ftol, xtol, gtol)
             except BudgetExhausted:
-                message = "budget exhausted"
+                stop = Stop.budget(objective.budget, truncated=True)
                 break
-        return nit, message
+        return nit, stop
+
+
+def _least_squares_stop(status: int, budget: int, ftol: float, xtol: float, gtol: float) -> Stop:
+    """scipy ``least_squares``'s status as a :class:`Stop` (1: gtol, 2: ftol, 3: xtol, 4: ftol and
+    xtol; 0: ``max_nfev``, which is the remaining budget)."""
+    fired = {1: {"gtol": gtol}, 2: {"ftol": ftol}, 3: {"xtol": xtol},
+             4: {"ftol": ftol, "xtol": xtol}}
+    if status in fired:
+        return Stop(Status.CONVERGED, fired[status])
+    if status == 0:
+        return Stop.budget(budget)
+    raise RuntimeError(f"lsq: scipy least_squares returned status {status}")

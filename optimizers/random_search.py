@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from optimizers.base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer, Stop
 
 
 class RandomSearchState(AskTell):
@@ -12,7 +12,7 @@ class RandomSearchState(AskTell):
         self.low, self.high = bounds[:, 0], bounds[:, 1]
         self.rng = rng
         self.batch = int(batch_size)
-        self.remaining = budget
+        self.budget = self.remaining = budget
 
     def ask(self):
         k = min(self.batch, self.remaining)
@@ -23,6 +23,8 @@ class RandomSearchState(AskTell):
         self.nit += 1
 
     def stop(self):
+        if self.remaining <= 0:
+            self.stop_reason = Stop.budget(self.budget)
         return self.remaining <= 0
 
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from optimizers.base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer, Status, Stop
 
 _EXP_CAP = 700.0
 
@@ -250,7 +250,7 @@ class SSAState(AskTell):
         self.nit = self.t
         self.phase = "producers"
         if self.t >= self.T:
-            self.message = f"{self.T} iterations done"
+            self.stop_reason = Stop(Status.SCHEDULE_DONE, {"iterations": self.T})
 
     def _update_best(self):
         j = int(np.argmin(self.pfit))

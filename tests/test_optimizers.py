@@ -144,3 +144,33 @@ def test_bad_fun_output():
 
     with pytest.raises(ValueError, match="NaN at row 2"):
         optimizers.get("cmaes").minimize(nan_row, BOUNDS, 100)
+
+
+def test_every_status_has_one_message_and_success_follows_the_status():
+    assert set(optimizers.STATUS_MESSAGES) == set(optimizers.Status)
+    assert len(set(optimizers.STATUS_MESSAGES.values())) == len(optimizers.Status)
+    for name in NAMES:
+        res = optimizers.get(name).minimize(Counting(), BOUNDS, 200, 0)
+        assert res.message == optimizers.STATUS_MESSAGES[res.status]
+        assert res.success == (res.status in optimizers.SUCCESS_STATUSES)
+
+
+def test_stop_reasons_are_structured():
+    Status = optimizers.Status
+    # a budget far below one SSA schedule: the last batch is cut and the budget is the reason
+    res = optimizers.get("ssa").minimize(Counting(), BOUNDS, 50, 0)
+    assert (res.status, dict(res.stop), res.success) == (Status.BATCH_TRUNCATED, {"budget": 50}, False)
+    # SSA's own schedule: 30 + 10 * (30 + 6) evaluations are 10 iterations
+    res = optimizers.get("ssa").minimize(Counting(), BOUNDS, 30 + 10 * 36, 0)
+    assert (res.status, dict(res.stop), res.success) == (Status.SCHEDULE_DONE, {"iterations": 10}, True)
+    # least squares on a sphere converges long before 5000 evaluations, on one of its tolerances
+    res = optimizers.get("lsq").minimize(Counting(), BOUNDS, 5000, 0)
+    assert res.status == Status.CONVERGED and res.nfev < 5000
+    assert set(res.stop) <= {"ftol", "xtol", "gtol"} and res.stop
+    # CMA-ES reports pycma's own stop dict, criterion by criterion
+    res = optimizers.get("cmaes").minimize(Counting(), BOUNDS, 20000, 0)
+    assert res.status == Status.CONVERGED and res.nfev < 20000
+    assert "maxfevals" not in res.stop and all(k.startswith("tol") for k in res.stop)
+    # random search spends exactly its budget
+    res = optimizers.get("random").minimize(Counting(), BOUNDS, 300, 0)
+    assert (res.status, res.nfev) == (Status.BUDGET_EXHAUSTED, 300)
