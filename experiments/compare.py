@@ -214,6 +214,7 @@ def resolve_config(args: argparse.Namespace) -> dict:
 def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
         progress: bool = True, plots: bool = True) -> dict:
     """Run the configuration and write the outputs; returns the summary."""
+    from experiments.paper import paper_section
     from experiments.report import write_all
 
     # the task function and class by their importable name, not as __main__.* (python -m):
@@ -253,7 +254,8 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
     cfg = dict(config, workers=workers, n_cells=len(specs), n_tasks=n_todo,
                n_cached=n_cached[0], wall_s=round(time.perf_counter() - t0, 3),
                source_hash=source_hash())
-    return write_all(records, out_dir, config=cfg, benchmark=bench, plots=plots)
+    return write_all(records, out_dir, config=cfg, benchmark=bench, plots=plots,
+                     sections=[paper_section])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -283,14 +285,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CellError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    from experiments.report import _fmt
+    from experiments.plotting import fmt_number
 
     lines = [f"wrote {out}/: results.csv, summary.json, report.md, plots"]
     for m, s in summary["methods"].items():
         a = s["atp_mm"]
         red = s.get("reduction_pct")
-        lines.append(f"  {m:22s} AT_p {_fmt(a['median'], 4):>7s} mm "
-                     f"[{_fmt(a['q25'], 4)}, {_fmt(a['q75'], 4)}]"
+        lines.append(f"  {m:22s} AT_p {fmt_number(a['median'], 4):>7s} mm "
+                     f"[{fmt_number(a['q25'], 4)}, {fmt_number(a['q75'], 4)}]"
                      + ("" if red is None else f"  reduction {red:.1f} %"))
     print("\n".join(lines))
     return 0

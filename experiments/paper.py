@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import plotting
+from experiments.plotting import fmt_fixed
 from experiments.stats import quartiles
 
 PAPER_43_44 = {
@@ -69,14 +71,6 @@ def _quartiles(values) -> tuple[float, float, float]:
     return q["median"], q["q25"], q["q75"]
 
 
-def _fmt(x: float) -> str:
-    if not np.isfinite(x):
-        return "n/a"
-    if x != 0 and abs(x) < 1e-3:
-        return f"{x:.2e}"
-    return f"{x:.3f}"
-
-
 def main_scenario(records) -> str | None:
     """The scenario of the main grid (the first record on the line that is not geometric_only)."""
     for r in records:
@@ -124,41 +118,19 @@ def figures_322(records) -> list[dict]:
 # ---------------------------------------------------------------------------------- plots
 
 
-def _figure(figsize=(7.0, 4.2)):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig, path: Path) -> Path:
-    from experiments.report import save_figure
-
-    return save_figure(fig, path)
-
-
 def plot_convergence(records, path: Path) -> Path | None:
     """Fig. 4: mean over the circle's targets of the best-so-far Phi, ISSA vs SSA, seed by seed."""
-    fig = _figure()
-    ax = fig.add_subplot(1, 1, 1)
-    drawn = False
-    for method, colour in (("issa", "tab:red"), ("ssa", "tab:blue")):
-        for i, r in enumerate(_select(records, method=method, trajectory="circle", fidelity="kinematic")):
-            h = np.asarray(r.get("history") or [], dtype=float)
-            if h.size == 0:
-                continue
-            ax.semilogy(np.arange(1, h.size + 1), np.maximum(h, 1e-16), color=colour, alpha=0.6,
-                        label=method.upper() if i == 0 else None)
-            drawn = True
-    if not drawn:
-        return None
-    ax.set_xlabel("objective evaluations per target")
-    ax.set_ylabel("mean best Phi over targets (mm)")
-    ax.set_title("Fig. 4 analogue: circle, geometric errors only")
-    ax.legend()
-    return _save(fig, path)
+    curves = [
+        (method.upper() if i == 0 else None, r.get("history") or [], colour)
+        for method, colour in (("issa", "tab:red"), ("ssa", "tab:blue"))
+        for i, r in enumerate(_select(records, method=method, trajectory="circle",
+                                      fidelity="kinematic"))
+    ]
+    return plotting.plot_convergence(
+        curves, path, title="Fig. 4 analogue: circle, geometric errors only",
+        xlabel="objective evaluations per target", ylabel="mean best Phi over targets (mm)",
+        figsize=(7.0, 4.2),
+    )
 
 
 def plot_errors_xy_circle(records, path: Path) -> Path | None:
@@ -167,7 +139,7 @@ def plot_errors_xy_circle(records, path: Path) -> Path | None:
     after = _select(records, method="issa", trajectory="circle", fidelity="kinematic")
     if not before or not after:
         return None
-    fig = _figure((8.0, 5.0))
+    fig = plotting.figure((8.0, 5.0), constrained=False)
     for row, (rec, title) in enumerate(((before[0], "before ISSA (Fig. 6)"), (after[0], "after ISSA (Fig. 7)"))):
         e = np.asarray(rec["errors_xy_mm"])
         t = np.arange(len(e)) * 0.05
@@ -179,7 +151,7 @@ def plot_errors_xy_circle(records, path: Path) -> Path | None:
         ax.legend(fontsize=8)
     ax.set_xlabel("t (s)")
     fig.tight_layout()
-    return _save(fig, path)
+    return plotting.save_figure(fig, path)
 
 
 def plot_static_errors(records, path: Path, scenario: str | None) -> Path | None:
@@ -188,7 +160,7 @@ def plot_static_errors(records, path: Path, scenario: str | None) -> Path | None
     after = _select(records, method="issa", trajectory="workspace", scenario=scenario)
     if not before or not after:
         return None
-    fig = _figure((8.0, 4.0))
+    fig = plotting.figure((8.0, 4.0), constrained=False)
     ax = fig.add_subplot(1, 1, 1)
     k = np.arange(1, len(before[0]["errors_xy_mm"]) + 1)
     for rec, label, off in ((before[0], "before (Fig. 10)", -0.2), (after[0], "after ISSA (Fig. 11)", 0.2)):
@@ -197,7 +169,7 @@ def plot_static_errors(records, path: Path, scenario: str | None) -> Path | None
     ax.set_xlabel("static point")
     ax.set_ylabel("position error (mm)")
     ax.legend()
-    return _save(fig, path)
+    return plotting.save_figure(fig, path)
 
 
 # -------------------------------------------------------------------------------- section
@@ -224,9 +196,9 @@ def paper_section(records: Sequence[Mapping], out_dir) -> str:
         ok = (abs(row["ratio"] - 1) <= 0.25) if np.isfinite(row["ratio"]) else False
         mark = ("yes" if ok else "**no**") if target else "(not a target)"
         lines.append(
-            f"| {row['label']} | {row['paper']:.3f} | {_fmt(row['median'])} "
-            f"[{_fmt(row['q25'])}, {_fmt(row['q75'])}] | {_fmt(row['ratio'])} | {mark} | "
-            f"{_fmt(row['measurements']) if np.isfinite(row['measurements']) else 'n/a'} |"
+            f"| {row['label']} | {row['paper']:.3f} | {fmt_fixed(row['median'])} "
+            f"[{fmt_fixed(row['q25'])}, {fmt_fixed(row['q75'])}] | {fmt_fixed(row['ratio'])} | {mark} | "
+            f"{fmt_fixed(row['measurements']) if np.isfinite(row['measurements']) else 'n/a'} |"
         )
     misses = [r["label"] for r in figures_43_44(records)
               if r["label"] in CALIBRATION_TARGETS and not abs(r["ratio"] - 1) <= 0.25]
@@ -259,8 +231,8 @@ def paper_section(records: Sequence[Mapping], out_dir) -> str:
         "|---|---|---|",
     ]
     for row in figures_322(records):
-        lines.append(f"| {row['label']} | {_fmt(row['paper'])} | {_fmt(row['median'])} "
-                     f"[{_fmt(row['q25'])}, {_fmt(row['q75'])}] (n = {row['n']}) |")
+        lines.append(f"| {row['label']} | {fmt_fixed(row['paper'])} | {fmt_fixed(row['median'])} "
+                     f"[{fmt_fixed(row['q25'])}, {fmt_fixed(row['q75'])}] (n = {row['n']}) |")
     plots = [
         plot_convergence(records, out_dir / "paper_fig4_convergence.png"),
         plot_errors_xy_circle(records, out_dir / "paper_fig6_7_errors_xy.png"),

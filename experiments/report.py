@@ -16,12 +16,9 @@ with the per-method figures over seeds on the first scenario's main trajectory (
 from __future__ import annotations
 
 import csv
-import importlib
-import importlib.util
 import io
 import json
 import math
-import sys
 import traceback
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -30,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from experiments import stats
+from experiments import plotting, stats
 from experiments.cache import atomic_write
+from experiments.plotting import figure, fmt_number, fmt_pvalue, save_figure
 
 #: The scalar fields of a record, in CSV column order (extra scalar fields follow, sorted).
 SCALAR_FIELDS = (
@@ -127,27 +125,6 @@ def build_summary(records: Sequence[Mapping], *, config: Mapping | None = None,
 # -------------------------------------------------------------------------------- markdown
 
 
-def _fmt(v: Any, digits: int = 3) -> str:
-    """A number for a table: integers whole, others to ``digits`` significant digits."""
-    if v is None or isinstance(v, bool):
-        return "n/a" if v is None else str(v)
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return str(v)
-    if not math.isfinite(f):
-        return "n/a"
-    if f == int(f) and abs(f) < 1e12:
-        return str(int(f))
-    return f"{f:.{digits}g}"
-
-
-def _fmt_p(p: Any) -> str:
-    if p is None:
-        return "n/a"
-    return f"{p:.2e}" if p < 1e-3 else f"{p:.3f}"
-
-
 def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -162,12 +139,12 @@ def methods_table(msum: Mapping[str, Mapping]) -> str:
         red = s.get("reduction_pct")
         rows.append([
             f"`{m}`",
-            f"{_fmt(a['median'], 4)} [{_fmt(a['q25'], 4)}, {_fmt(a['q75'], 4)}]",
+            f"{fmt_number(a['median'], 4)} [{fmt_number(a['q25'], 4)}, {fmt_number(a['q75'], 4)}]",
             "n/a" if red is None else f"{red:.1f}",
-            _fmt(s.get("mean_error_mm", {}).get("median"), 4),
-            _fmt(s.get("max_error_mm", {}).get("median"), 4),
-            _fmt(s.get("measurements"), 6), _fmt(s.get("evaluations"), 6),
-            _fmt(s.get("wall_s"), 3), s.get("n_seeds", ""),
+            fmt_number(s.get("mean_error_mm", {}).get("median"), 4),
+            fmt_number(s.get("max_error_mm", {}).get("median"), 4),
+            fmt_number(s.get("measurements"), 6), fmt_number(s.get("evaluations"), 6),
+            fmt_number(s.get("wall_s"), 3), s.get("n_seeds", ""),
         ])
     return md_table(["method", "AT_p mm, median [q25, q75]", "reduction %", "mean err mm",
                      "max err mm", "measurements", "evaluations", "wall s", "seeds"], rows)
@@ -180,9 +157,9 @@ def wilcoxon_md(rows: Sequence[Mapping]) -> str:
     for r in rows:
         ok = r.get("status") == "ok"
         out.append([f"`{r['a']}` vs `{r['b']}`", r.get("n", 0),
-                    _fmt(r.get("statistic"), 4) if ok else "n/a",
-                    _fmt_p(r.get("pvalue")) if ok else "n/a",
-                    _fmt(r.get("median_diff"), 4), "" if ok else r.get("reason", "")])
+                    fmt_number(r.get("statistic"), 4) if ok else "n/a",
+                    fmt_pvalue(r.get("pvalue")) if ok else "n/a",
+                    fmt_number(r.get("median_diff"), 4), "" if ok else r.get("reason", "")])
     return md_table(["pair (a vs b)", "n", "W", "p (two-sided)", "median a-b mm", "note"], out)
 
 
@@ -216,13 +193,13 @@ def benchmark_md(bench: Mapping) -> str:
             c, sh = d.get("centred"), d.get("shifted")
             rows.append([
                 f"`{opt}`", g,
-                f"{_fmt(c['median'])} [{_fmt(c.get('iqr'))}]" if c else "-",
-                f"{_fmt(sh['median'])} [{_fmt(sh.get('iqr'))}]" if sh else "-",
-                _fmt(pairs.get(g)),
+                f"{fmt_number(c['median'])} [{fmt_number(c.get('iqr'))}]" if c else "-",
+                f"{fmt_number(sh['median'])} [{fmt_number(sh.get('iqr'))}]" if sh else "-",
+                fmt_number(pairs.get(g)),
             ])
     text = md_table(["optimiser", "problem", "centred: median [IQR]", "shifted: median [IQR]",
                      "centre-bias ratio"], rows)
-    overall = [[f"`{o}`", _fmt(b.get("ratio"))] for o, b in bias.items()]
+    overall = [[f"`{o}`", fmt_number(b.get("ratio"))] for o, b in bias.items()]
     if overall:
         text += "\nCentre-bias ratio over all problems (median shifted error / median centred " \
                 "error; >> 1 flags a pull towards the origin):\n\n"
@@ -231,22 +208,6 @@ def benchmark_md(bench: Mapping) -> str:
 
 
 # ------------------------------------------------------------------------------------ plots
-
-
-def _figure(figsize=(7.0, 4.5)):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def save_figure(fig, path, dpi: int = 110) -> Path:
-    """Render ``fig`` to PNG in memory, then write it atomically."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    return atomic_write(path, buf.getvalue())
 
 
 def best_method(msum: Mapping[str, Mapping], baseline: str = stats.BASELINE) -> str | None:
@@ -281,7 +242,7 @@ def plot_atp_box(records, path, *, scenario, trajectory) -> Path | None:
             labels.append(m)
     if not data:
         return None
-    fig = _figure((max(6.0, 0.55 * len(labels) + 2.0), 4.5))
+    fig = figure((max(6.0, 0.55 * len(labels) + 2.0), 4.5))
     ax = fig.add_subplot()
     ax.boxplot(data, showmeans=False)
     ax.set_xticks(range(1, len(labels) + 1), labels, rotation=45, ha="right")
@@ -297,7 +258,7 @@ def plot_trajectories(records, path, methods, *, scenario, trajectory, seed) -> 
     recs = [(m, r) for m, r in recs if r is not None and r.get("barycentre_mm")]
     if not recs:
         return None
-    fig = _figure((10.0, 4.8))
+    fig = figure((10.0, 4.8))
     ax, axz = fig.subplots(1, 2)
     T = np.asarray(recs[0][1]["targets_mm"], dtype=float)
     for a in (ax, axz):
@@ -329,7 +290,7 @@ def plot_errors_xy(records, path, methods, *, scenario, trajectory, seed) -> Pat
     recs = [(m, r) for m, r in recs if r is not None and r.get("errors_xy_mm")]
     if not recs:
         return None
-    fig = _figure((9.0, 5.5))
+    fig = figure((9.0, 5.5))
     axes = fig.subplots(2, 1, sharex=True)
     for m, r in recs:
         E = np.asarray(r["errors_xy_mm"], dtype=float)
@@ -348,23 +309,11 @@ def plot_errors_xy(records, path, methods, *, scenario, trajectory, seed) -> Pat
 
 def plot_convergence(records, path, *, scenario, trajectory, seed) -> Path | None:
     """Best-so-far objective vs evaluations of the methods that record a history (Fig. 4)."""
-    recs = [r for r in records if r.get("scenario") == scenario
-            and r.get("trajectory") == trajectory and r.get("seed") == seed and r.get("history")]
-    if not recs:
-        return None
-    fig = _figure()
-    ax = fig.add_subplot()
-    for r in recs:
-        h = np.asarray(r["history"], dtype=float).ravel()
-        if h.size:
-            ax.plot(np.arange(1, h.size + 1), h, lw=1.0, label=r["method"])
-    ax.set_yscale("log")
-    ax.set_xlabel("objective evaluations")
-    ax.set_ylabel("mean best-so-far objective")
-    ax.set_title(f"Convergence: {trajectory}, seed {seed}")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    return save_figure(fig, path)
+    curves = [(r["method"], r["history"], None) for r in records
+              if r.get("scenario") == scenario and r.get("trajectory") == trajectory
+              and r.get("seed") == seed and r.get("history")]
+    return plotting.plot_convergence(curves, path,
+                                     title=f"Convergence: {trajectory}, seed {seed}")
 
 
 def render_rig(records, path, method, *, scenario, trajectory, seed) -> Path | None:
@@ -433,26 +382,21 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
 # ------------------------------------------------------------------------------ the report
 
 
-def _paper_section(records, out_dir) -> str | None:
-    """``experiments.paper.paper_section(records, out_dir)`` if that exists (a failure there is
-    reported in the section and warned about, so the rest of the report is still written)."""
-    name = f"{__package__}.paper"
-    if name not in sys.modules and importlib.util.find_spec(name) is None:
-        return None
+def _section(make_section: Callable, records, out_dir) -> str | None:
+    """``make_section(records, out_dir)``; a failure there is reported in the section and warned
+    about, so the rest of the report is still written."""
+    name = getattr(make_section, "__qualname__", repr(make_section))
     try:
-        fn: Callable | None = getattr(importlib.import_module(name), "paper_section", None)
-        if fn is None:
-            return None
-        return fn(list(records), Path(out_dir))
+        return make_section(list(records), Path(out_dir))
     except Exception as exc:  # noqa: BLE001 - the rest of the report must still be written
-        warnings.warn(f"report: experiments.paper.paper_section failed: {exc!r}", stacklevel=2)
+        warnings.warn(f"report: section {name} failed: {exc!r}", stacklevel=2)
         tb = "".join(traceback.format_exception_only(type(exc), exc)).strip()
-        return f"## Paper reproduction\n\n_The paper section failed: `{tb}`._\n"
+        return f"## Section {name}\n\n_This section failed: `{tb}`._\n"
 
 
 def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[Path] = (),
               out_dir=None, benchmark: Mapping | None = None,
-              paper_md: str | None = None) -> str:
+              sections_md: Sequence[str] = ()) -> str:
     """The Markdown report text."""
     parts = ["# cdpm-env: comparison of compensation methods\n"]
     cfg = summary.get("config")
@@ -471,8 +415,7 @@ def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[P
             parts.append(f"### Methods, trajectory `{traj}`{main}\n\n" + methods_table(msum))
         parts.append(f"### Paired Wilcoxon signed-rank tests (AT_p, trajectory "
                      f"`{ss['main_trajectory']}`, paired by seed)\n\n" + wilcoxon_md(ss["wilcoxon"]))
-    if paper_md:
-        parts.append(paper_md.strip() + "\n")
+    parts += [md.strip() + "\n" for md in sections_md if md]
     if benchmark is not None:
         parts.append("## Optimiser benchmark (centred and shifted+rotated test functions)\n\n"
                      + benchmark_md(benchmark))
@@ -484,12 +427,13 @@ def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[P
 
 
 def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = None,
-              benchmark: Mapping | None = None, plots: bool = True, paper: bool = True) -> dict:
+              benchmark: Mapping | None = None, plots: bool = True,
+              sections: Sequence[Callable] = ()) -> dict:
     """Write results.csv, records.json, summary.json, the plots and report.md into ``out_dir``.
 
     Returns the summary. ``benchmark`` is the output of :func:`experiments.optimizer_benchmark.run_config`
-    (or its ``summary``); ``paper`` calls ``experiments.paper.paper_section(records, out_dir)``
-    if that exists.
+    (or its ``summary``); each of ``sections`` is called as ``section(records, out_dir)`` and
+    returns a Markdown section of the report (e.g. :func:`experiments.paper.paper_section`).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -499,8 +443,8 @@ def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = N
     write_json(records, out_dir / "records.json")
     write_json(summary, out_dir / "summary.json")
     files = make_plots(records, out_dir, summary) if plots else []
-    paper_md = _paper_section(records, out_dir) if paper else None
+    sections_md = [_section(make, records, out_dir) for make in sections]
     text = report_md(records, summary, plots=files, out_dir=out_dir, benchmark=benchmark,
-                     paper_md=paper_md)
+                     sections_md=sections_md)
     atomic_write(out_dir / "report.md", text)
     return summary

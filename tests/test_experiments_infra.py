@@ -10,13 +10,11 @@ import csv
 import dataclasses
 import json
 import sys
-import types
 
 import numpy as np
 import pytest
 from scipy import stats as sps
 
-import experiments
 from experiments import compare, report, stats
 from experiments.cache import (
     CacheWarning,
@@ -264,21 +262,18 @@ def synthetic_records(methods=("none", "issa", "issa+idw10"), seeds=(0, 1, 2, 3)
     return out
 
 
-@pytest.fixture
-def fake_paper(monkeypatch):
-    mod = types.ModuleType("experiments.paper")
-    mod.paper_section = lambda records, out_dir: f"## Paper reproduction\n\n{len(records)} cells\n"
-    monkeypatch.setitem(sys.modules, "experiments.paper", mod)
-    monkeypatch.setattr(experiments, "paper", mod, raising=False)
+def fake_paper(records, out_dir):
+    return f"## Paper reproduction\n\n{len(records)} cells\n"
 
 
-def test_report_files_columns_and_public_schema(tmp_path, fake_paper):
+def test_report_files_columns_and_public_schema(tmp_path):
     from experiments import optimizer_benchmark as benchmark
 
     cfg = benchmark.BenchmarkConfig(("random",), ("sphere",), (2,), 60, (1, 2))
     bench = benchmark.run_config(cfg)
     recs = synthetic_records()
-    summary = report.write_all(recs, tmp_path, config={"quick": True}, benchmark=bench)
+    summary = report.write_all(recs, tmp_path, config={"quick": True}, benchmark=bench,
+                               sections=[fake_paper])
     for name in ("results.csv", "summary.json", "records.json", "report.md"):
         assert (tmp_path / name).is_file()
     with open(tmp_path / "results.csv", newline="") as fh:

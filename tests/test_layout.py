@@ -26,13 +26,54 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def _imports(name: str) -> list[tuple[str, list[str]]]:
-    """``(imported module, [names])`` for every import statement of ``name``, lazy ones included."""
-    path = MODULES[name]
-    is_pkg = path.name == "__init__.py"
+def _literal_name(arg: ast.expr, package: str) -> str | None:
+    """A string literal, or an f-string of ``__package__`` and literals, as its value; else None."""
+    if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+        return arg.value
+    if isinstance(arg, ast.JoinedStr):
+        parts = []
+        for v in arg.values:
+            if isinstance(v, ast.Constant):
+                parts.append(str(v.value))
+            elif isinstance(v, ast.FormattedValue) and getattr(v.value, "id", None) == "__package__":
+                parts.append(package)
+            else:
+                return None
+        return "".join(parts)
+    return None
+
+
+def _literal_assignments(tree: ast.AST, package: str) -> dict[str, str]:
+    """Names assigned exactly once in the module, to a literal module name."""
+    values: dict[str, list] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 \
+                and isinstance(node.targets[0], ast.Name):
+            values.setdefault(node.targets[0].id, []).append(_literal_name(node.value, package))
+    return {k: v[0] for k, v in values.items() if len(v) == 1 and v[0] is not None}
+
+
+def _dynamic_import(node: ast.Call, package: str, names: dict[str, str]) -> str | None:
+    """The module of ``importlib.import_module(<literal>)`` (also ``import_module(...)``, an
+    f-string of ``__package__`` and literals, or a name assigned once to such a literal)."""
+    func = node.func
+    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+    if name != "import_module" or not node.args:
+        return None
+    arg = node.args[0]
+    if isinstance(arg, ast.Name):
+        return names.get(arg.id)
+    return _literal_name(arg, package)
+
+
+def imports_of_source(source: str, name: str, is_pkg: bool = False) -> list[tuple[str, list[str]]]:
+    """``(imported module, [names])`` for every import of module ``name`` given its source: import
+    statements (lazy ones included) and ``importlib.import_module`` calls on literal names."""
     package = name if is_pkg else name.rpartition(".")[0]
+    tree = ast.parse(source)
+    names = _literal_assignments(tree, package)
     out = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out += [(a.name, []) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -43,7 +84,16 @@ def _imports(name: str) -> list[tuple[str, list[str]]]:
             else:
                 mod = node.module or ""
             out.append((mod, [a.name for a in node.names]))
+        elif isinstance(node, ast.Call):
+            mod = _dynamic_import(node, package, names)
+            if mod is not None:
+                out.append((mod, []))
     return out
+
+
+def _imports(name: str) -> list[tuple[str, list[str]]]:
+    path = MODULES[name]
+    return imports_of_source(path.read_text(), name, path.name == "__init__.py")
 
 
 def _project_edges(name: str) -> set[str]:
@@ -64,6 +114,22 @@ def test_optimizers_import_nothing_of_the_project():
         for mod, _ in _imports(name):
             top = mod.split(".")[0]
             assert top not in {"cdpm_env", "experiments", "benchmarks"}, (name, mod)
+
+
+def test_a_dynamic_import_of_a_literal_name_counts():
+    source = (
+        "import importlib\n"
+        "from importlib import import_module\n"
+        "def f(name):\n"
+        "    importlib.import_module('experiments.paper')\n"
+        "    import_module(f'{__package__}.report')\n"
+        "    importlib.import_module(name)\n"  # an argument: unknown
+        "    mod = f'{__package__}.stats'\n"
+        "    importlib.import_module(mod)\n"  # a name bound once to a literal
+    )
+    mods = sorted(m for m, _ in imports_of_source(source, "experiments.x"))
+    assert mods == ["experiments.paper", "experiments.report", "experiments.stats",
+                    "importlib", "importlib"]
 
 
 def test_no_import_cycles():
