@@ -81,7 +81,7 @@ def test_tensions_minimum_and_infeasible_target():
                                     {"type": "ineq", "fun": lambda t: t - 10.0}],
                        options={"ftol": 1e-14, "maxiter": 500})
         np.testing.assert_allclose(T[k], res.x, atol=1e-5)
-    with pytest.raises(ValueError, match="row 1"):
+    with pytest.raises(ValueError, match="row 2"):
         model.tensions_for(np.array([[0.0, 0.0], [0.0, 1500.0]]))
 
 

@@ -183,11 +183,11 @@ def test_input_validation():
         identify_rigid(MECH, L50, P50[:49])
     bad = P50.copy()
     bad[17, 1] = np.nan
-    with pytest.raises(ValueError, match="measured_mm row 17"):
+    with pytest.raises(ValueError, match="measured_mm row 18"):
         identify_rigid(MECH, L50, bad)
     badl = L50.copy()
     badl[3, 0] = np.inf
-    with pytest.raises(ValueError, match="lengths_mm row 3"):
+    with pytest.raises(ValueError, match="lengths_mm row 4"):
         identify_rigid(MECH, badl, P50)
     with pytest.raises(ValueError, match="method"):
         identify_rigid(MECH, L50, P50, method="svd")

@@ -139,7 +139,7 @@ def test_missing_vertex_raises_naming_the_point_row():
     grid_mm = 10.0
     vertices = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
     idw = CableSpaceIDW(ANCHORS, grid_mm, vertices, vertices)
-    with pytest.raises(ValueError, match=r"point row 2 \[15.0, 5.0\]: vertex \[20.0, 0.0\]"):
+    with pytest.raises(ValueError, match=r"point row 3 \[15.0, 5.0\]: vertex \[20.0, 0.0\]"):
         idw.correction_mm(np.array([[1.0, 1.0], [9.0, 9.0], [15.0, 5.0]]))
     with pytest.raises(ValueError, match=r"\(K, 2\)"):
         CableSpaceIDW(ANCHORS, grid_mm, vertices, vertices[:3])

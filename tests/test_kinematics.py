@@ -156,14 +156,14 @@ def test_fk_outside_the_hull_raises_and_flags():
     res = solve_forward_kinematics(ANCHORS, lengths)
     assert res.inside.tolist() == [True, False]
     np.testing.assert_allclose(res.position_mm[1], [1200.0, 0.0], atol=1e-6)
-    with pytest.raises(ForwardKinematicsError, match="row 1"):
+    with pytest.raises(ForwardKinematicsError, match="row 2"):
         forward_kinematics(ANCHORS, lengths)
 
 
 def test_fk_rejects_bad_lengths():
     with pytest.raises(ValueError, match="shape"):
         forward_kinematics(ANCHORS, np.ones((3, 5)))
-    with pytest.raises(ValueError, match="row 1"):
+    with pytest.raises(ValueError, match="row 2"):
         forward_kinematics(ANCHORS, [[1000.0] * 4, [np.nan] * 4])
 
 

@@ -140,10 +140,10 @@ def test_bad_commands_raise_naming_shape_or_row():
         rig.execute(c[:, :3])
     bad = c.copy()
     bad[2, 1] = np.nan
-    with pytest.raises(ValueError, match="row 2 is not finite"):
+    with pytest.raises(ValueError, match="row 3 is not finite"):
         rig.execute(bad)
     bad[2, 1] = -5.0
-    with pytest.raises(ValueError, match="row 2 has a non-positive"):
+    with pytest.raises(ValueError, match="row 3 has a non-positive"):
         rig.execute(bad)
     assert rig.measurements == 0
 
@@ -154,11 +154,11 @@ def test_unreachable_commands_are_reported_then_raised_on_request():
     c[1] *= 2.0  # every cable much too long: the end-effector drops out of the frame
     res = rig.execute(c)
     np.testing.assert_array_equal(res.ok, [True, False, True])
-    assert res.messages[0] == "" and "row 1" in res.messages[1] and "outside" in res.messages[1]
+    assert res.messages[0] == "" and "row 2" in res.messages[1] and "outside" in res.messages[1]
     assert np.all(np.isfinite(res.position_mm))
     strict = Rig("li2023", truth_seed=0, on_fault="raise")
     before = strict.friction_state
-    with pytest.raises(RigFault, match="row 1"):
+    with pytest.raises(RigFault, match="row 2"):
         strict.execute(c)
     assert strict.friction_state is before and strict.measurements == 0
 

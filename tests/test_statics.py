@@ -232,7 +232,7 @@ def test_trilateration_exact_for_rigid_lengths():
 
 
 def test_bad_free_lengths_raise():
-    with pytest.raises(ValueError, match="row 1"):
+    with pytest.raises(ValueError, match="row 2"):
         solve_equilibrium(MECH.anchors_mm, [[1e3] * 4, [np.nan, 1, 1, 1]], 5000.0, W)
     with pytest.raises(ValueError, match="shape"):
         solve_equilibrium(MECH.anchors_mm, np.ones((2, 3)), 5000.0, W)

@@ -131,5 +131,5 @@ def test_grid_edge_cases_in_floating_point():
         grid_cells([[0.0, 0.0]], 0.0)
     with pytest.raises(ValueError, match="points_mm"):
         grid_cells(np.zeros((3, 3)), 10.0)
-    with pytest.raises(ValueError, match="row 1"):
+    with pytest.raises(ValueError, match="row 2"):
         grid_cells([[0.0, 0.0], [np.nan, 1.0]], 10.0)

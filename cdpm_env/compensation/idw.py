@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpm_env import validation
 from cdpm_env.model import kinematics
 from cdpm_env.task import targets
 
@@ -67,10 +68,9 @@ class CableSpaceIDW:
         r = np.asarray(self.reached_mm, dtype=np.float64)
         if v.ndim != 2 or v.shape[1] != 2 or r.shape != v.shape:
             raise ValueError(f"vertices_mm and reached_mm must both be (K, 2), got {v.shape} and {r.shape}")
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(r))):
-            raise ValueError("vertices_mm and reached_mm must be finite")
-        if not (self.grid_mm > 0):
-            raise ValueError(f"grid_mm must be > 0, got {self.grid_mm}")
+        validation.check_finite_rows(v, "vertices_mm")
+        validation.check_finite_rows(r, "reached_mm")
+        validation.grid_size(self.grid_mm)
         object.__setattr__(self, "vertices_mm", v)
         object.__setattr__(self, "reached_mm", r)
 
@@ -97,7 +97,7 @@ class CableSpaceIDW:
         if np.any(missing):
             j = int(np.flatnonzero(missing)[0])
             raise ValueError(
-                f"point row {j // 4} {np.asarray(points_mm)[j // 4].tolist()}: vertex "
+                f"point {validation.row_label(j // 4)} {np.asarray(points_mm)[j // 4].tolist()}: vertex "
                 f"{corners.reshape(-1, 2)[j].tolist()} of its cell was not measured"
             )
         return idx.reshape(corners.shape[:2])

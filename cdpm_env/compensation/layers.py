@@ -34,6 +34,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cdpm_env import validation
 from cdpm_env.compensation.idw import CableSpaceIDW
 from cdpm_env.identify import rigid
 from cdpm_env.model import kinematics
@@ -471,8 +472,7 @@ class GridIDWCompensation(CommandLayer):
         self, env: gym.Env, grid_mm: float = 10.0, power: float = 1.0, order: str = "path",
         calibrations: dict | None = None,
     ) -> None:
-        if not (np.isfinite(grid_mm) and grid_mm > 0):
-            raise ValueError(f"grid_mm must be finite and > 0, got {grid_mm}")
+        grid_mm = validation.grid_size(grid_mm)
         if order not in ("path", "raster"):
             raise ValueError(f"order must be 'path' or 'raster', got {order!r}")
         super().__init__(env, calibrations)

@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
+from cdpm_env import validation
 from cdpm_env.model.cables import PulleyLayout, cable_geometry
 from cdpm_env.model.friction import PlayState, play_operator_with_derivative
 from cdpm_env.model.mechanism import Mechanism
@@ -187,15 +188,7 @@ class ElastostaticModel:
         return home_state(self.mechanism)
 
     def _commands(self, commands) -> np.ndarray:
-        c = np.asarray(commands, dtype=np.float64)
-        if c.ndim == 1:
-            c = c[None, :]
-        if c.ndim != 2 or c.shape[1] != self.m:
-            raise ValueError(f"commands must have shape (n, {self.m}), got {c.shape}")
-        if not np.all(np.isfinite(c)):
-            row = int(np.argwhere(~np.isfinite(c))[0, 0])
-            raise ValueError(f"commands row {row} is not finite")
-        return c
+        return validation.as_commands(commands, self.m, "commands")
 
     # -- forward --------------------------------------------------------------------------------
     def free_lengths(self, commands, start_state: PlayState | None = None):
@@ -366,7 +359,7 @@ def _constrained_tensions(A, T, T0, tmin, row):
                     best, best_cost = z, cost
     if best is None:
         raise ValueError(
-            f"targets_mm row {row}: no tension distribution balances gravity with every cable "
+            f"targets_mm {validation.row_label(row)}: no tension distribution balances gravity with every cable "
             f">= {tmin} N (target outside the wrench-feasible workspace)"
         )
     return np.maximum(T + N @ best, tmin)
@@ -576,17 +569,13 @@ def identify_elastostatic(
     pulley_radius_mm : fixed, known pulley radius.
     initial : start (and fixed values) of the fit; default the prior mean model.
     """
-    c = np.asarray(commands, dtype=np.float64)
-    y = np.asarray(measured, dtype=np.float64)
     m = mechanism.m
-    if c.ndim != 2 or c.shape[1] != m:
-        raise ValueError(f"commands must have shape (N, {m}), got {c.shape}")
+    c = validation.as_rows(commands, m, "commands", finite=False, allow_single=False)
+    y = validation.as_points(measured, "measured", finite=False, allow_single=False)
     if y.shape != (c.shape[0], 2):
         raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
-    for name, a in (("commands", c), ("measured", y)):
-        if not np.all(np.isfinite(a)):
-            row = int(np.argwhere(~np.isfinite(a))[0, 0])
-            raise ValueError(f"{name} row {row} is not finite")
+    validation.as_commands(c, m, "commands")
+    validation.check_finite_rows(y, "measured")
     if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
         raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
     pri, use_prior = _resolve_prior(prior)

@@ -55,6 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpm_env import validation
 from cdpm_env.model.kinematics import (
     error_jacobian,
     forward_kinematics,
@@ -129,7 +130,7 @@ class RigidModel:
         """Positions ``(n, 2)`` the model reaches for commanded geometric lengths ``(n, m)``: forward
         kinematics of ``a + da`` with lengths ``l + dl`` (Eq. 13). Raises
         :class:`~cdpm_env.model.kinematics.ForwardKinematicsError` for a row outside the workspace."""
-        lengths = _lengths(lengths_mm, self.m)
+        lengths = validation.as_rows(lengths_mm, self.m, "lengths_mm", finite=False)
         return forward_kinematics(self.anchors_mm, lengths + self.zero_length_mm, P0_mm)
 
 
@@ -160,21 +161,6 @@ class GeometricIdentification:
         """Root mean square of the Euclidean residuals, mm."""
         r = self.residuals_mm
         return float(np.sqrt(np.mean(np.einsum("ni,ni->n", r, r))))
-
-
-def _lengths(lengths_mm: np.ndarray, m: int, name: str = "lengths_mm") -> np.ndarray:
-    lengths = np.asarray(lengths_mm, dtype=np.float64)
-    if lengths.ndim == 1 and lengths.shape == (m,):
-        lengths = lengths[None, :]
-    if lengths.ndim != 2 or lengths.shape[1] != m:
-        raise ValueError(f"{name} must have shape (N, {m}), got {lengths.shape}")
-    return lengths
-
-
-def _check_finite(x: np.ndarray, name: str) -> None:
-    if not np.all(np.isfinite(x)):
-        row = int(np.argwhere(~np.isfinite(x))[0, 0])
-        raise ValueError(f"{name} row {row} is not finite: {x[row].tolist()}")
 
 
 def stacked_error_jacobian(anchors_mm: np.ndarray, P_mm: np.ndarray) -> np.ndarray:
@@ -288,18 +274,14 @@ def identify_rigid(
     if method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
     m = mechanism.m
-    lengths = _lengths(lengths_mm, m)
-    measured = np.asarray(measured_mm, dtype=np.float64)
-    if measured.ndim == 1 and measured.shape == (2,):
-        measured = measured[None, :]
-    if measured.ndim != 2 or measured.shape[1] != 2:
-        raise ValueError(f"measured_mm must have shape (N, 2), got {measured.shape}")
+    lengths = validation.as_rows(lengths_mm, m, "lengths_mm", finite=False)
+    measured = validation.as_points(measured_mm, "measured_mm", finite=False)
     if measured.shape[0] != lengths.shape[0]:
         raise ValueError(
             f"lengths_mm has N = {lengths.shape[0]} rows but measured_mm has {measured.shape[0]}"
         )
-    _check_finite(lengths, "lengths_mm")
-    _check_finite(measured, "measured_mm")
+    validation.check_finite_rows(lengths, "lengths_mm")
+    validation.check_finite_rows(measured, "measured_mm")
     n_params = 3 * m
     n = lengths.shape[0]
     if 2 * n < n_params:

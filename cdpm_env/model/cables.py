@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from cdpm_env import validation
+
 HOME_MM = (0.0, 0.0)
 
 
@@ -93,15 +95,6 @@ def layout_of(params: Any) -> PulleyLayout:
     return PulleyLayout.build(params, 0.0)
 
 
-def _points(P: Any) -> np.ndarray:
-    P = np.asarray(P, dtype=np.float64)
-    if P.shape == (2,):
-        P = P[None, :]
-    if P.ndim != 2 or P.shape[1] != 2:
-        raise ValueError(f"P must have shape (n, 2), got {P.shape}")
-    return P
-
-
 def cable_geometry(params: Any, P: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Effector-side geometric lengths, unit directions and tangent lengths of every cable.
 
@@ -118,7 +111,7 @@ def cable_geometry(params: Any, P: Any) -> tuple[np.ndarray, np.ndarray, np.ndar
     t : (n, m) straight (tangent) lengths, mm; the Hessian of lambda_i is (I - u u^T) / t.
     """
     lay = layout_of(params)
-    P = _points(P)
+    P = validation.as_points(P, "P", finite=False)
     return _geometry(lay, P[:, 0:1], P[:, 1:2])
 
 

@@ -12,18 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpm_env import validation
+
 
 class ForwardKinematicsError(RuntimeError):
     """Forward kinematics did not converge, or converged outside the workspace."""
-
-
-def _points(P: np.ndarray, name: str = "P") -> np.ndarray:
-    P = np.asarray(P, dtype=np.float64)
-    if P.ndim == 1 and P.shape == (2,):
-        P = P[None, :]
-    if P.ndim != 2 or P.shape[1] != 2:
-        raise ValueError(f"{name} must have shape (n, 2), got {P.shape}")
-    return P
 
 
 def _anchors(anchors: np.ndarray, n: int) -> np.ndarray:
@@ -37,7 +30,7 @@ def _anchors(anchors: np.ndarray, n: int) -> np.ndarray:
 
 def cable_vectors(anchors: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cable lengths ``(n, m)`` and unit vectors u_i ``(n, m, 2)`` (Eq. 1: L_i = l_i u_i = a_i - P)."""
-    P = _points(P)
+    P = validation.as_points(P, "P", finite=False)  # hot path: shape only
     a = _anchors(anchors, P.shape[0])
     L = a - P[:, None, :]
     lengths = np.hypot(L[..., 0], L[..., 1])
@@ -87,7 +80,7 @@ def position_error(
     ``da_mm`` ``(m, 2)``: exit-point errors (true minus nominal); ``dl_mm`` ``(m,)`` or ``(n, m)``:
     cable-length errors (true length minus commanded).
     """
-    P = _points(P)
+    P = validation.as_points(P, "P", finite=False)  # hot path: shape only
     u = jacobian(anchors, P)
     Jp = pseudo_inverse(u)
     da = np.asarray(da_mm, dtype=np.float64)
@@ -103,7 +96,7 @@ def error_jacobian(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
 
     Columns are [da_1x, da_1y, ..., da_mx, da_my, dl_1, ..., dl_m]: dP = J_m dp (Eq. 18).
     """
-    P = _points(P)
+    P = validation.as_points(P, "P", finite=False)  # hot path: shape only
     u = jacobian(anchors, P)
     Jp = pseudo_inverse(u)
     n, m, _ = u.shape
@@ -126,10 +119,7 @@ class ForwardKinematicsResult:
 
 
 def _inside_hull(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
-    from scipy.spatial import ConvexHull
-
-    eq = ConvexHull(np.asarray(anchors).reshape(-1, 2)).equations
-    return np.all(P @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1)
+    return validation.inside_hull(validation.hull_equations(anchors), P, 1e-9)
 
 
 _EPS = float(np.finfo(np.float64).eps)
@@ -190,16 +180,9 @@ def solve_forward_kinematics(
     converged when its step is below ``tol_mm``. Never returns NaN: points that fail are flagged
     ``converged = False``.
     """
-    lengths = np.asarray(lengths, dtype=np.float64)
-    if lengths.ndim == 1:
-        lengths = lengths[None, :]
     a = np.asarray(anchors, dtype=np.float64)
     m = a.shape[-2]
-    if lengths.ndim != 2 or lengths.shape[1] != m:
-        raise ValueError(f"lengths must have shape (n, {m}), got {lengths.shape}")
-    if not np.all(np.isfinite(lengths)):
-        row = int(np.argwhere(~np.isfinite(lengths))[0, 0])
-        raise ValueError(f"lengths row {row} is not finite")
+    lengths = validation.as_rows(lengths, m, "lengths")
     n = lengths.shape[0]
     a3 = _anchors(a, n)
     shared = a3.shape[0] == 1
@@ -207,7 +190,7 @@ def solve_forward_kinematics(
     if P0 is None:
         P = np.broadcast_to(centroid, (n, 2)).copy()
     else:
-        P = _points(P0, "P0").copy()
+        P = validation.as_points(P0, "P0", finite=False).copy()
         if P.shape[0] == 1 and n > 1:
             P = np.repeat(P, n, axis=0)
         if P.shape[0] != n:
@@ -301,7 +284,7 @@ def forward_kinematics(
         row = int(np.flatnonzero(bad)[0])
         why = "did not converge" if not res.converged[row] else "lies outside the anchors' hull"
         raise ForwardKinematicsError(
-            f"forward kinematics row {row} {why} (position {res.position_mm[row].tolist()}, "
+            f"forward kinematics {validation.row_label(row)} {why} (position {res.position_mm[row].tolist()}, "
             f"residual {res.residual_mm[row]:.3g} mm); {int(bad.sum())} of {bad.size} rows bad"
         )
     return res.position_mm

@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import tomllib
 
+from cdpm_env import validation
+
 GRAVITY_M_S2 = 9.81
 
 def check_table_keys(where: str, table: Any, keys: tuple[str, ...]) -> None:
@@ -69,15 +71,13 @@ def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:
         raise ValueError(f"{name} must have shape (m, 2), got {a.shape}")
     if a.shape[0] < 3:
         raise ValueError(f"{name} needs m >= 3 cables, got m = {a.shape[0]}")
-    if not np.all(np.isfinite(a)):
-        row = int(np.argwhere(~np.isfinite(a))[0, 0])
-        raise ValueError(f"{name} row {row} is not finite: {a[row].tolist()}")
+    validation.check_finite_rows(a, name)
     diff = a[:, None, :] - a[None, :, :]
     dist = np.hypot(diff[..., 0], diff[..., 1])
     np.fill_diagonal(dist, np.inf)
     if np.min(dist) < 1e-6:
         i, j = np.unravel_index(np.argmin(dist), dist.shape)
-        raise ValueError(f"{name} rows {min(i, j)} and {max(i, j)} are the same point")
+        raise ValueError(f"{name} rows {min(i, j) + 1} and {max(i, j) + 1} are the same point")
     centred = a - a.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)
     if sv[1] <= 1e-9 * max(sv[0], 1.0):
@@ -148,13 +148,8 @@ class Mechanism:
 
     def contains(self, points_mm: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
         """(n,) bool: which points lie inside the anchors' convex hull, ``margin_mm`` inside it."""
-        from scipy.spatial import ConvexHull
-
         pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
-        hull = ConvexHull(self.anchors_mm)
-        # hull.equations rows: n . x + c <= 0 inside, with |n| = 1
-        dist = pts @ hull.equations[:, :2].T + hull.equations[:, 2]
-        return np.all(dist <= -margin_mm, axis=1)
+        return validation.inside_hull(validation.hull_equations(self.anchors_mm), pts, -margin_mm)
 
     def to_mapping(self) -> dict:
         """The ``[mechanism]`` table of a scenario TOML."""

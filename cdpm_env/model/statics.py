@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpm_env import validation
 from cdpm_env.model.cables import PulleyLayout, _geometry
 
 EPS = np.finfo(np.float64).eps
@@ -240,17 +241,7 @@ def solve_equilibrium(
     """
     lay = PulleyLayout.build(anchors_mm, pulley_radius_mm)
     m = lay.anchors_mm.shape[0]
-    l0 = np.asarray(free_length_mm, dtype=np.float64)
-    if l0.ndim == 1:
-        l0 = l0[None, :]
-    if l0.ndim != 2 or l0.shape[1] != m:
-        raise ValueError(f"free_length_mm must have shape (n, {m}), got {l0.shape}")
-    if not np.all(np.isfinite(l0)):
-        row = int(np.argwhere(~np.isfinite(l0))[0, 0])
-        raise ValueError(f"free_length_mm row {row} is not finite")
-    if np.any(l0 <= 0):
-        row = int(np.argwhere(l0 <= 0)[0, 0])
-        raise ValueError(f"free_length_mm row {row} has a non-positive length")
+    l0 = validation.as_rows(free_length_mm, m, "free_length_mm", positive=True)
     EA = np.broadcast_to(np.asarray(EA_N, dtype=np.float64), (m,))
     if not np.all(np.isfinite(EA)) or np.any(EA <= 0):
         raise ValueError("EA_N must be finite and > 0")

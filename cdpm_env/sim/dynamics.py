@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import pymunk
 
+from cdpm_env import validation
 from cdpm_env.model.mechanism import GRAVITY_M_S2, weight_of
 
 #: newtons to pymunk force units (kg*mm/s^2)
@@ -427,14 +428,7 @@ class DynamicSimulator:
 
     # -- running -------------------------------------------------------------------------------
     def _commands(self, commands_mm: Any) -> np.ndarray:
-        c = np.asarray(commands_mm, dtype=np.float64)
-        if c.ndim == 1:
-            c = c[None, :]
-        if c.ndim != 2 or c.shape[1] != self.m:
-            raise ValueError(f"commands_mm must have shape (n, {self.m}), got {c.shape}")
-        if not np.all(np.isfinite(c)):
-            raise ValueError("commands_mm must be finite")
-        return c
+        return validation.as_commands(commands_mm, self.m, "commands_mm")
 
     def _substeps(self, seconds: float, name: str) -> int:
         k = round(seconds / self.dt_s)

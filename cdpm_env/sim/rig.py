@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from cdpm_env import validation
 from cdpm_env.model import statics
 from cdpm_env.model.friction import PlayState, play_operator
 from cdpm_env.model.kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
@@ -133,9 +134,7 @@ class Rig:
         self.truth: RigTruth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
         self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
         self.measurements = 0
-        from scipy.spatial import ConvexHull
-
-        self._hull = ConvexHull(self.truth.anchors_mm).equations.copy()
+        self._hull = validation.hull_equations(self.truth.anchors_mm)
         self._half_width = self.truth.friction_half_width_mm
         self.home_command_mm = self.mechanism.home_command_mm
         self.home_command_mm.setflags(write=False)
@@ -189,29 +188,16 @@ class Rig:
         l0 = t.free_length_from_command(commands, delta)
         if np.any(l0 <= 0):
             row = int(np.argwhere(l0 <= 0)[0, 0])
-            raise ValueError(f"commands_mm row {row} gives a non-positive free length")
+            raise ValueError(f"commands_mm {validation.row_label(row)} gives a non-positive free length")
         eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
         return eq, l0
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
-        try:
-            c = np.array(commands_mm, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError("commands_mm must be an (n, m) array of numbers") from None
-        if c.ndim != 2 or c.shape[1] != self.m:
-            raise ValueError(f"commands_mm must have shape (n, {self.m}), got {c.shape}")
-        bad = ~np.all(np.isfinite(c), axis=1)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"commands_mm row {row} is not finite: {c[row].tolist()}")
-        bad = np.any(c <= 0, axis=1)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"commands_mm row {row} has a non-positive length: {c[row].tolist()}")
-        return c
+        return validation.as_commands(commands_mm, self.m, "commands_mm", allow_single=False,
+                                      copy=True)
 
     def _inside(self, P: np.ndarray) -> np.ndarray:
-        return np.all(P @ self._hull[:, :2].T + self._hull[:, 2] <= 0.0, axis=1)
+        return validation.inside_hull(self._hull, P)
 
     def execute(self, commands_mm: Any, *, measure: bool = True) -> RigResult:
         """Execute drive-length commands ``(n, m)`` in order and (by default) measure each pose.
@@ -237,13 +223,13 @@ class Rig:
         messages = [""] * n
         for k in np.flatnonzero(~ok):  # only the faulty rows get a message
             if all_slack[k]:
-                messages[k] = f"row {k}: every cable is slack (end-effector at {P[k].tolist()})"
+                messages[k] = f"{validation.row_label(k)}: every cable is slack (end-effector at {P[k].tolist()})"
             elif not inside[k]:
                 messages[k] = (
-                    f"row {k}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
+                    f"{validation.row_label(k)}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
                 )
             else:
-                messages[k] = f"row {k}: {what}"
+                messages[k] = f"{validation.row_label(k)}: {what}"
         if self.on_fault == "raise" and not ok.all():
             raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
         self._play = new_state

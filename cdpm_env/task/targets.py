@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cdpm_env import validation
+
 SQUARE_SIDE_MM = 520.0
 C1_MM = (-260.0, 260.0)
 C3_MM = (260.0, -260.0)
@@ -125,33 +127,14 @@ def named(name: str, **kwargs) -> np.ndarray:
     raise ValueError(f"unknown trajectory {name!r}; known: {list(NAMES)}")
 
 
-def _grid(grid_mm: float) -> float:
-    g = float(grid_mm)
-    if not (np.isfinite(g) and g > 0):
-        raise ValueError(f"grid_mm must be finite and > 0, got {grid_mm}")
-    return g
-
-
-def _points(points_mm: np.ndarray) -> np.ndarray:
-    P = np.asarray(points_mm, dtype=np.float64)
-    if P.ndim == 1 and P.shape == (2,):
-        P = P[None, :]
-    if P.ndim != 2 or P.shape[1] != 2:
-        raise ValueError(f"points_mm must have shape (n, 2), got {P.shape}")
-    if not np.all(np.isfinite(P)):
-        row = int(np.argwhere(~np.isfinite(P))[0, 0])
-        raise ValueError(f"points_mm row {row} is not finite")
-    return P
-
-
 def grid_cells(points_mm: np.ndarray, grid_mm: float) -> np.ndarray:
     """Integer indices ``(n, 2)`` of the grid cells containing the points: ``floor(p / g)``.
 
     Corrected by one where rounding would break ``i g <= x < (i+1) g`` as evaluated in floating
     point, so that every point lies inside the cell whose vertices :func:`cell_vertices` returns.
     """
-    P = _points(points_mm)
-    g = _grid(grid_mm)
+    P = validation.as_points(points_mm, "points_mm")
+    g = validation.grid_size(grid_mm)
     idx = np.floor(P / g)
     idx -= idx * g > P
     idx += (idx + 1) * g <= P
@@ -166,7 +149,7 @@ def cell_vertices(cells: np.ndarray, grid_mm: float) -> np.ndarray:
         c = c[None, :]
     if c.ndim != 2 or c.shape[1] != 2:
         raise ValueError(f"cells must have shape (n, 2), got {c.shape}")
-    g = _grid(grid_mm)
+    g = validation.grid_size(grid_mm)
     return _corner_indices(c.astype(np.int64)) * g
 
 
@@ -186,7 +169,7 @@ def unique_vertices(points_mm: np.ndarray, grid_mm: float) -> tuple[np.ndarray, 
     :func:`cell_vertices` (``vertices_mm[index[p]] == cell_vertices(grid_cells(p))``). These are
     the "sampling points" the grid-IDW compensation measures (Section 3.3, step 2).
     """
-    g = _grid(grid_mm)
+    g = validation.grid_size(grid_mm)
     cells = grid_cells(points_mm, g)
     corners = _corner_indices(cells).reshape(-1, 2)
     # sort key (j, i): row-major with rows of constant y
