@@ -303,9 +303,7 @@ class ElastostaticModel:
 
         The tensions are the distribution closest to the pretension (or to
         ``reference_tensions_N``) that balances gravity, every one >= ``min_tension_N``."""
-        P = np.atleast_2d(np.asarray(targets_mm, dtype=np.float64))
-        if P.ndim != 2 or P.shape[1] != 2 or not np.all(np.isfinite(P)):
-            raise ValueError(f"targets_mm must be a finite (n, 2) array, got shape {P.shape}")
+        P = validation.as_points(targets_mm, "targets_mm")
         T = self.tensions_for(P, pretension_N, min_tension_N, reference_tensions_N)
         lam, _, _ = cable_geometry(PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm), P)
         l0 = lam / (1.0 + T / self.EA_N)
