@@ -265,14 +265,47 @@ def identify_rigid(
     ``J = J_m(a + da, predicted)`` (Eq. 19), and solves ``J d = r`` in least squares (Eq. 20) with
     the chosen regularisation; ``dp += d``.
     """
+    lengths, measured = _identification_data(mechanism, lengths_mm, measured_mm)
+    _check_settings(method, rcond, damping, max_iter, linearisation)
+    dp = np.zeros(3 * mechanism.m)
+    model = RigidModel.nominal(mechanism)
+    predicted = _predict_all(model, lengths, measured)
+    converged = False
+    iterations = 0
+    V_kept = np.zeros((dp.size, 0))
+    for iterations in range(1, int(max_iter) + 1):
+        r = (measured - predicted).reshape(-1)
+        J = _linearise(model, lengths, predicted, linearisation)
+        step, V_kept = _regularised_step(J, r, dp, method, rcond, damping)
+        dp = dp + step
+        model = RigidModel.from_dp(mechanism, dp)
+        predicted = _predict_all(model, lengths, predicted)
+        if np.linalg.norm(step) < tol:
+            converged = True
+            break
+    # report the spectrum at the final model
+    s_final = np.linalg.svd(_linearise(model, lengths, predicted, linearisation), compute_uv=False)
+    cond = float(s_final[0] / s_final[-1]) if s_final[-1] > 0 else float("inf")
+    return GeometricIdentification(
+        model=model,
+        dp=dp,
+        residuals_mm=measured - predicted,
+        rank=int(V_kept.shape[1]),
+        condition_number=cond,
+        singular_values=s_final,
+        retained_directions=V_kept,
+        iterations=iterations,
+        converged=converged,
+        method=method,
+    )
+
+
+def _identification_data(mechanism: Mechanism, lengths_mm, measured_mm
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The checked data of :func:`identify_rigid`: lengths (N, m) and measured positions (N, 2),
+    finite, with enough points (2N equations) for the 3m parameters."""
     if not isinstance(mechanism, Mechanism):
         raise TypeError(f"mechanism must be a Mechanism, got {type(mechanism).__name__}")
-    if linearisation not in LINEARISATIONS:
-        raise ValueError(
-            f"linearisation must be one of {list(LINEARISATIONS)}, got {linearisation!r}"
-        )
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
     m = mechanism.m
     lengths = validation.as_rows(lengths_mm, m, "lengths_mm", finite=False)
     measured = validation.as_points(measured_mm, "measured_mm", finite=False)
@@ -289,6 +322,18 @@ def identify_rigid(
             f"too few points: N = {n} gives {2 * n} equations for {n_params} parameters "
             f"(need N >= {(n_params + 1) // 2})"
         )
+    return lengths, measured
+
+
+def _check_settings(method: str, rcond: float, damping: float, max_iter: int,
+                    linearisation: str) -> None:
+    """The solver settings of :func:`identify_rigid`, or a ValueError naming the bad one."""
+    if linearisation not in LINEARISATIONS:
+        raise ValueError(
+            f"linearisation must be one of {list(LINEARISATIONS)}, got {linearisation!r}"
+        )
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
     if not (np.isfinite(rcond) and rcond >= 0):
         raise ValueError(f"rcond must be finite and >= 0, got {rcond}")
     if not (np.isfinite(damping) and damping > 0):
@@ -296,50 +341,27 @@ def identify_rigid(
     if int(max_iter) < 1:
         raise ValueError(f"max_iter must be >= 1, got {max_iter}")
 
-    dp = np.zeros(n_params)
-    model = RigidModel.nominal(mechanism)
-    predicted = _predict_all(model, lengths, measured)
-    converged = False
-    iterations = 0
-    s = np.zeros(n_params)
-    V_kept = np.zeros((n_params, 0))
-    for iterations in range(1, int(max_iter) + 1):
-        r = (measured - predicted).reshape(-1)
-        J = _linearise(model, lengths, predicted, linearisation)
-        U, s, Vt = np.linalg.svd(J, full_matrices=False)
-        Utr = U.T @ r
-        if method == "tsvd":
-            floor = np.finfo(float).eps * max(J.shape) * s[0]
-            keep = s > max(rcond * s[0], floor)
-            step = Vt[keep].T @ (Utr[keep] / s[keep])
-        else:
-            keep = s > damping
-            # min ||r - J d||^2 + damping^2 ||dp + d||^2, solved in J's SVD basis
-            Vdp = Vt @ dp
-            step = Vt.T @ ((s * Utr - damping**2 * Vdp) / (s**2 + damping**2))
-        V_kept = Vt[keep].T
-        dp = dp + step
-        model = RigidModel.from_dp(mechanism, dp)
-        predicted = _predict_all(model, lengths, predicted)
-        if np.linalg.norm(step) < tol:
-            converged = True
-            break
-    # report the spectrum at the final model
-    J = _linearise(model, lengths, predicted, linearisation)
-    s_final = np.linalg.svd(J, compute_uv=False)
-    cond = float(s_final[0] / s_final[-1]) if s_final[-1] > 0 else float("inf")
-    return GeometricIdentification(
-        model=model,
-        dp=dp,
-        residuals_mm=measured - predicted,
-        rank=int(V_kept.shape[1]),
-        condition_number=cond,
-        singular_values=s_final,
-        retained_directions=V_kept,
-        iterations=iterations,
-        converged=converged,
-        method=method,
-    )
+
+def _regularised_step(J: np.ndarray, r: np.ndarray, dp: np.ndarray, method: str, rcond: float,
+                      damping: float) -> tuple[np.ndarray, np.ndarray]:
+    """One Gauss-Newton step d of Eq. 20, ``J d = r`` in least squares, regularised by ``method``;
+    returns d and the retained right singular vectors (3m, rank).
+
+    ``"tsvd"``: the directions with singular values above ``rcond * s_max`` (and machine
+    precision); ``"lm"``: min ||r - J d||^2 + damping^2 ||dp + d||^2 (damping towards the
+    nominal), solved in J's SVD basis.
+    """
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    Utr = U.T @ r
+    if method == "tsvd":
+        floor = np.finfo(float).eps * max(J.shape) * s[0]
+        keep = s > max(rcond * s[0], floor)
+        step = Vt[keep].T @ (Utr[keep] / s[keep])
+    else:
+        keep = s > damping
+        Vdp = Vt @ dp
+        step = Vt.T @ ((s * Utr - damping**2 * Vdp) / (s**2 + damping**2))
+    return step, Vt[keep].T
 
 
 def retained_covariance(

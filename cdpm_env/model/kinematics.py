@@ -185,88 +185,121 @@ def solve_forward_kinematics(
     lengths = validation.as_rows(lengths, m, "lengths")
     n = lengths.shape[0]
     a3 = _anchors(a, n)
-    shared = a3.shape[0] == 1
     centroid = a3.mean(axis=1)  # (1 or n, 2)
-    if P0 is None:
-        P = np.broadcast_to(centroid, (n, 2)).copy()
-    else:
-        P = validation.as_points(P0, "P0", finite=False).copy()
-        if P.shape[0] == 1 and n > 1:
-            P = np.repeat(P, n, axis=0)
-        if P.shape[0] != n:
-            raise ValueError(f"P0 must have shape (1, 2) or ({n}, 2), got {P.shape}")
-    Px, Py = P[:, 0].copy(), P[:, 1].copy()
-    AX, AY = a3[..., 0], a3[..., 1]
-    cost_all = np.empty(n)
-    converged = np.zeros(n, dtype=bool)
-
-    # working set: indices still iterating, compacted only when it has halved (cheap indexing)
-    idx = np.arange(n)
-    w_ax, w_ay = (AX, AY) if shared else (AX[idx], AY[idx])
-    w_l, w_x, w_y = lengths, Px.copy(), Py.copy()
-    w_lam = np.full(n, 1e-3)
-    w_active = np.ones(n, dtype=bool)
-    cost, slack, bx, by, hxx, hxy, hyy = _fk_terms(w_ax, w_ay, w_x, w_y, w_l)
+    P = _start_positions(centroid, n, P0)
+    out = _FKSolution(P)
+    work = _NewtonWorkingSet(a3, lengths, P)
     it = 0
     for it in range(1, max_iter + 1):
-        damp = w_lam * 0.5 * (hxx + hyy)
+        done, converged_now = work.step(tol_mm)
+        if np.any(done):
+            work.retire(done, converged_now, out)
+        if not np.any(work.active):
+            break
+        work.compact()
+    work.retire(work.active, np.zeros_like(work.active), out)  # ran out of iterations
+    return out.result(a3, centroid, m, it)
+
+
+def _start_positions(centroid: np.ndarray, n: int, P0) -> np.ndarray:
+    """The start (n, 2) of every row: the anchors' centroid, or ``P0`` ((2,), (1, 2) or (n, 2))."""
+    if P0 is None:
+        return np.broadcast_to(centroid, (n, 2)).copy()
+    P = validation.as_points(P0, "P0", finite=False).copy()
+    if P.shape[0] == 1 and n > 1:
+        P = np.repeat(P, n, axis=0)
+    if P.shape[0] != n:
+        raise ValueError(f"P0 must have shape (1, 2) or ({n}, 2), got {P.shape}")
+    return P
+
+
+class _FKSolution:
+    """The rows' final positions, costs and convergence flags, filled as rows finish."""
+
+    def __init__(self, P: np.ndarray) -> None:
+        n = P.shape[0]
+        self.Px, self.Py = P[:, 0].copy(), P[:, 1].copy()
+        self.cost = np.empty(n)
+        self.converged = np.zeros(n, dtype=bool)
+
+    def result(self, a3: np.ndarray, centroid: np.ndarray, m: int, iterations: int
+               ) -> ForwardKinematicsResult:
+        """The result; a row that ended non-finite is put at the centroid, unconverged."""
+        P = np.stack([self.Px, self.Py], axis=1)
+        cost = self.cost
+        finite = np.all(np.isfinite(P), axis=1) & np.isfinite(cost)
+        converged = self.converged & finite
+        if not np.all(finite):
+            bad = ~finite
+            P[bad] = centroid[0] if a3.shape[0] == 1 else centroid[bad]
+            cost[bad] = np.inf
+        rms = np.sqrt(cost / m)
+        inside = _inside_hull(a3.mean(axis=0), P)
+        return ForwardKinematicsResult(P, rms, converged, inside, iterations)
+
+
+class _NewtonWorkingSet:
+    """The rows still iterating and their damped-Newton state, compacted only when it has
+    halved (cheap indexing). ``terms`` are :func:`_fk_terms` at the current positions."""
+
+    def __init__(self, a3: np.ndarray, lengths: np.ndarray, P: np.ndarray) -> None:
+        n = lengths.shape[0]
+        self.shared = a3.shape[0] == 1
+        self.idx = np.arange(n)
+        self.ax, self.ay = a3[..., 0], a3[..., 1]
+        self.lengths = lengths
+        self.x, self.y = P[:, 0].copy(), P[:, 1].copy()
+        self.lam = np.full(n, 1e-3)
+        self.active = np.ones(n, dtype=bool)
+        self.terms = _fk_terms(self.ax, self.ay, self.x, self.y, self.lengths)
+
+    def step(self, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        """One damped Newton step ``(H + lam tr(H)/2 I) dP = b`` of every active row; accepted
+        where the cost does not increase beyond its round-off (near the minimum the decrease of
+        a Newton step is below the round-off of the cost), lam adapted (Levenberg-Marquardt).
+        Returns the rows that are done and those of them that converged."""
+        cost, slack, bx, by, hxx, hxy, hyy = self.terms
+        damp = self.lam * 0.5 * (hxx + hyy)
         axx, ayy = hxx + damp, hyy + damp
         det = axx * ayy - hxy * hxy
         sx = (ayy * bx - hxy * by) / det
         sy = (axx * by - hxy * bx) / det
-        sx[~w_active] = 0.0
-        sy[~w_active] = 0.0
-        nx, ny = w_x + sx, w_y + sy
-        c_new, slack_n, bx_n, by_n, hxx_n, hxy_n, hyy_n = _fk_terms(w_ax, w_ay, nx, ny, w_l)
+        sx[~self.active] = 0.0
+        sy[~self.active] = 0.0
+        nx, ny = self.x + sx, self.y + sy
+        new = _fk_terms(self.ax, self.ay, nx, ny, self.lengths)
         step = np.sqrt(sx * sx + sy * sy)
-        # accept a non-increasing cost, up to its round-off (near the minimum the decrease of a
-        # Newton step is below the round-off of the cost)
-        better = w_active & (c_new <= cost + slack)
-        w_x = np.where(better, nx, w_x)
-        w_y = np.where(better, ny, w_y)
-        cost = np.where(better, c_new, cost)
-        slack = np.where(better, slack_n, slack)
-        bx = np.where(better, bx_n, bx)
-        by = np.where(better, by_n, by)
-        hxx = np.where(better, hxx_n, hxx)
-        hxy = np.where(better, hxy_n, hxy)
-        hyy = np.where(better, hyy_n, hyy)
-        w_lam = np.where(better, np.maximum(w_lam * 0.2, 1e-12), w_lam * 10.0)
-        small = w_active & (step < tol_mm)
-        done = small | (w_lam > 1e10)
-        done &= w_active
+        better = self.active & (new[0] <= cost + slack)
+        self.x = np.where(better, nx, self.x)
+        self.y = np.where(better, ny, self.y)
+        self.terms = tuple(np.where(better, t_new, t) for t_new, t in zip(new, self.terms))
+        self.lam = np.where(better, np.maximum(self.lam * 0.2, 1e-12), self.lam * 10.0)
+        small = self.active & (step < tol_mm)
+        done = (small | (self.lam > 1e10)) & self.active
         # a step below tolerance (accepted, or rejected at round-off level) means converged
-        conv_now = small & np.isfinite(step)
-        if np.any(done):
-            gi = idx[done]
-            converged[gi] = conv_now[done]
-            Px[gi], Py[gi], cost_all[gi] = w_x[done], w_y[done], cost[done]
-            w_active &= ~done
-        n_active = int(w_active.sum())
-        if n_active == 0:
-            break
-        if n_active <= w_active.size // 2:
-            keep = w_active
-            idx = idx[keep]
-            if not shared:
-                w_ax, w_ay = w_ax[keep], w_ay[keep]
-            w_l, w_x, w_y, w_lam = w_l[keep], w_x[keep], w_y[keep], w_lam[keep]
-            cost, slack, bx, by = cost[keep], slack[keep], bx[keep], by[keep]
-            hxx, hxy, hyy = hxx[keep], hxy[keep], hyy[keep]
-            w_active = np.ones(idx.size, dtype=bool)
-    if np.any(w_active):  # ran out of iterations
-        gi = idx[w_active]
-        Px[gi], Py[gi], cost_all[gi] = w_x[w_active], w_y[w_active], cost[w_active]
-    P = np.stack([Px, Py], axis=1)
-    finite = np.all(np.isfinite(P), axis=1) & np.isfinite(cost_all)
-    converged &= finite
-    if not np.all(finite):
-        bad = ~finite
-        P[bad] = centroid[0] if shared else centroid[bad]
-        cost_all[bad] = np.inf
-    rms = np.sqrt(cost_all / m)
-    inside = _inside_hull(a3.mean(axis=0), P)
-    return ForwardKinematicsResult(P, rms, converged, inside, it)
+        return done, small & np.isfinite(step)
+
+    def retire(self, done: np.ndarray, converged: np.ndarray, out: _FKSolution) -> None:
+        """Copy the rows ``done`` to ``out`` and stop iterating them."""
+        if not np.any(done):
+            return
+        gi = self.idx[done]
+        out.converged[gi] = converged[done]
+        out.Px[gi], out.Py[gi], out.cost[gi] = self.x[done], self.y[done], self.terms[0][done]
+        self.active &= ~done
+
+    def compact(self) -> None:
+        """Drop the finished rows once at most half of the working set is active."""
+        if int(self.active.sum()) > self.active.size // 2:
+            return
+        keep = self.active
+        self.idx = self.idx[keep]
+        if not self.shared:
+            self.ax, self.ay = self.ax[keep], self.ay[keep]
+        self.lengths, self.x, self.y = self.lengths[keep], self.x[keep], self.y[keep]
+        self.lam = self.lam[keep]
+        self.terms = tuple(t[keep] for t in self.terms)
+        self.active = np.ones(self.idx.size, dtype=bool)
 
 
 def forward_kinematics(
