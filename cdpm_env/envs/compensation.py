@@ -21,7 +21,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from cdpm_env import validation
 from cdpm_env.model import kinematics
 from cdpm_env.sim.rig import Rig
 from cdpm_env.sim.scenario import load_scenario
@@ -41,7 +40,13 @@ def resolve_trajectory(trajectory: Any, static_seed: int = 0) -> np.ndarray:
         if trajectory == "workspace":
             return targets.workspace_points(50, seed=static_seed)
         return targets.named(trajectory)
-    return validation.as_points(trajectory, "trajectory", allow_single=False, min_rows=1, copy=True)
+    pts = np.array(trajectory, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
+        raise ValueError(f"trajectory must be a name or an (n, 2) array, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        row = int(np.argwhere(~np.isfinite(pts))[0, 0])
+        raise ValueError(f"trajectory row {row} is not finite: {pts[row].tolist()}")
+    return pts
 
 
 class CompensationEnv(gym.Env):
@@ -74,8 +79,13 @@ class CompensationEnv(gym.Env):
         self.scenario = load_scenario(scenario)
         self.mechanism = self.scenario.mechanism
         self.targets_mm = resolve_trajectory(trajectory, static_seed)
-        validation.check_inside_workspace(self.mechanism.anchors_mm, self.targets_mm,
-                                          "trajectory", margin_mm=1.0)
+        outside = ~self.mechanism.contains(self.targets_mm, margin_mm=1.0)
+        if np.any(outside):
+            row = int(np.flatnonzero(outside)[0])
+            raise ValueError(
+                f"trajectory row {row} {self.targets_mm[row].tolist()} lies outside the workspace "
+                f"(the exit points' convex hull)"
+            )
         self.max_correction_mm = float(max_correction_mm)
         self.render_mode = render_mode
         self.rig_seed = rig_seed
