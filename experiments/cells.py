@@ -67,9 +67,10 @@ def _scenario_fingerprint(scenario: str) -> str:
     )
 
 
-def build_env(spec: CellSpec):
-    """The env of the cell with the method's compensator layers (not yet reset)."""
-    method = parse_method(spec.method)
+def build_env(spec: CellSpec, method=None):
+    """The env of the cell with the method's compensator layers (not yet reset); ``method`` is
+    ``parse_method(spec.method)`` if the caller has it."""
+    method = parse_method(spec.method) if method is None else method
     env = CompensationEnv(
         scenario=spec.scenario, trajectory=spec.trajectory, rig_seed=spec.seed, fidelity=spec.fidelity
     )
@@ -145,7 +146,7 @@ def run_cell(spec: CellSpec) -> dict:
     """Run one cell; returns the record of ``docs/compare_contract.md``."""
     method = parse_method(spec.method)
     t0 = time.perf_counter()
-    env, layered = build_env(spec)
+    env, layered = build_env(spec, method)
     policy = None
     evaluations = 0
     if method.kind == "agent":

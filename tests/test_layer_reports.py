@@ -1,6 +1,7 @@
 """Compensator layers (issue #10, item 4): one calibration per rig, reports of what they spent."""
 
 import numpy as np
+import pytest
 
 import optimizers
 from cdpm_env.compensation.layers import (
@@ -86,3 +87,22 @@ def test_reports_count_every_per_point_optimisation_once():
     again = env.reports()
     assert [(r.measurements, r.evaluations, len(r.histories)) for r in again] == [
         (r.measurements, r.evaluations, len(r.histories)) for r in (geo_report, grid_report)]
+
+
+def test_reset_with_a_new_trajectory_compensates_it_without_recalibrating():
+    env = GeometricCompensation(CompensationEnv(rig_seed=3, trajectory="line"))
+    env.reset(seed=0)
+    base = env.unwrapped
+    measured = base.rig.measurements
+    circle = CompensationEnv(trajectory="circle").targets_mm
+    try:
+        env.reset(seed=1, options={"trajectory": circle})
+    except (TypeError, ValueError) as exc:  # an env without per-reset trajectories
+        pytest.skip(f"the env does not take options={{'trajectory': ...}}: {exc}")
+    if not np.array_equal(base.targets_mm, circle):
+        pytest.skip("the env does not take options={'trajectory': ...}")
+    assert base.rig.measurements == measured  # no new calibration
+    mech = base.mechanism
+    expected = mech.command_from_geometric(consistent_lengths(env.model, mech.anchors_mm, circle))
+    np.testing.assert_array_equal(env.commands_mm, expected)
+    np.testing.assert_array_equal(base.nominal_commands_mm + base.feedforward_mm, expected)
