@@ -106,3 +106,13 @@ def test_reset_with_a_new_trajectory_compensates_it_without_recalibrating():
     expected = mech.command_from_geometric(consistent_lengths(env.model, mech.anchors_mm, circle))
     np.testing.assert_array_equal(env.commands_mm, expected)
     np.testing.assert_array_equal(base.nominal_commands_mm + base.feedforward_mm, expected)
+
+
+def test_the_cells_commands_are_the_ones_the_env_sends_at_zero_action():
+    env = GridIDWCompensation(GeometricCompensation(CompensationEnv(rig_seed=6)), grid_mm=20.0)
+    env.reset(seed=0)
+    sent = [env.step(np.zeros(4, np.float32))[4]["command_mm"]
+            for _ in range(len(env.unwrapped.targets_mm))]
+    # bit for bit: nominal + (compensated - nominal) is the compensated command (Sterbenz: the
+    # two are within a factor 2 of each other, so the difference and the sum are exact)
+    np.testing.assert_array_equal(np.array(sent), env.commands_mm)
