@@ -95,10 +95,10 @@ def build_env(spec: CellSpec, method=None):
     return env, layered
 
 
-def layer_reports(layered) -> tuple:
+def chain_reports(layered) -> tuple:
     """The compensator layers' reports (:class:`cdpm_env.compensation.layers.LayerReport`),
     innermost first; none for a bare env."""
-    return layered.reports() if isinstance(layered, CommandLayer) else ()
+    return layered.chain_reports() if isinstance(layered, CommandLayer) else ()
 
 
 def mean_history(reports) -> list[float] | None:
@@ -159,7 +159,7 @@ def run_cell(spec: CellSpec) -> dict:
         evaluations = steps
     layered.reset(seed=spec.seed)
     measurements = int(env.rig.measurements)
-    reports = layer_reports(layered)
+    reports = chain_reports(layered)
     if method.kind != "agent":
         evaluations = sum(r.evaluations for r in reports)
     wall_s = time.perf_counter() - t0

@@ -5,6 +5,7 @@ import pytest
 
 import optimizers
 from cdpm_env.compensation.layers import (
+    CommandLayer,
     GeometricCompensation,
     GridIDWCompensation,
     consistent_lengths,
@@ -30,7 +31,7 @@ def test_a_new_env_of_the_same_rig_reuses_the_calibration():
     second.reset(seed=1)
     assert second.unwrapped.rig.measurements == 0  # nothing measured again
     assert second.identification is first.identification
-    assert second.report.measurements == N_STATIC  # counted once, where they were spent
+    assert second.layer_report().measurements == N_STATIC  # counted once, where they were spent
     mech = second.unwrapped.mechanism
     expected = mech.command_from_geometric(
         consistent_lengths(first.model, mech.anchors_mm, second.unwrapped.targets_mm))
@@ -47,7 +48,7 @@ def test_grid_layer_measures_only_the_new_vertices_of_a_new_trajectory():
     line = GridIDWCompensation(CompensationEnv(rig_seed=2, trajectory="line"), grid_mm=grid_mm)
     line.reset(seed=0)
     n_line = len(_vertex_keys(line_p2p3(), grid_mm))
-    assert line.report.measurements == n_line
+    assert line.layer_report().measurements == n_line
     circle = GridIDWCompensation(CompensationEnv(rig_seed=2, trajectory="circle"),
                                  grid_mm=grid_mm, calibrations=line.calibrations)
     circle.reset(seed=0)
@@ -55,7 +56,7 @@ def test_grid_layer_measures_only_the_new_vertices_of_a_new_trajectory():
     new = _vertex_keys(targets, grid_mm) - _vertex_keys(line_p2p3(), grid_mm)
     assert 0 < len(new) < len(_vertex_keys(targets, grid_mm))
     assert circle.unwrapped.rig.measurements == len(new)
-    assert circle.report.measurements == n_line + len(new)
+    assert circle.layer_report().measurements == n_line + len(new)
     # every cell of both trajectories is interpolable on the one measured grid
     assert len(circle.interpolator.vertices_mm) == n_line + len(new)
     circle.command_for(line_p2p3())
@@ -68,7 +69,7 @@ def test_reports_count_every_per_point_optimisation_once():
         grid_mm=40.0,
     )
     env.reset(seed=0)
-    geo_report, grid_report = env.reports()
+    geo_report, grid_report = env.chain_reports()
     n_targets = len(env.unwrapped.targets_mm)
     n_vertices = len(unique_vertices(env.unwrapped.targets_mm, 40.0)[0])
     # the geometric layer solved one problem per target and one per vertex the grid measured
@@ -84,7 +85,7 @@ def test_reports_count_every_per_point_optimisation_once():
     np.testing.assert_array_equal(geo_report.histories[0], res.history)
     # a second episode computes nothing again
     env.reset()
-    again = env.reports()
+    again = env.chain_reports()
     assert [(r.measurements, r.evaluations, len(r.histories)) for r in again] == [
         (r.measurements, r.evaluations, len(r.histories)) for r in (geo_report, grid_report)]
 
@@ -116,3 +117,34 @@ def test_the_cells_commands_are_the_ones_the_env_sends_at_zero_action():
     # bit for bit: nominal + (compensated - nominal) is the compensated command (Sterbenz: the
     # two are within a factor 2 of each other, so the difference and the sum are exact)
     np.testing.assert_array_equal(np.array(sent), env.commands_mm)
+
+
+class _MeanOffset(CommandLayer):
+    """A layer in the earlier protocol: calibrate() into attributes, its own command_for. It
+    measures 3 points and shifts every command by the mean measured error's first coordinate."""
+
+    def calibrate(self, rig):
+        pts = np.array([[0.0, 0.0], [50.0, 0.0], [0.0, 50.0]])
+        res = rig.execute(self.inner_command_for(pts))
+        self.offset_mm = float(np.mean(res.measured_mm - pts, axis=0)[0])
+
+    def command_for(self, points_mm):
+        return self.inner_command_for(points_mm) + self.offset_mm
+
+
+def test_a_layer_of_the_earlier_protocol_recalibrates_when_the_rig_changes():
+    env = _MeanOffset(CompensationEnv(rig_seed=None))
+    env.reset(seed=1)
+    first = env.offset_mm
+    assert env.layer_report().measurements == 3 and env.unwrapped.rig.measurements == 3
+    env.reset()  # same machine: nothing measured
+    assert env.unwrapped.rig.measurements == 3
+    env.reset(seed=2)
+    second = env.offset_mm
+    assert second != first
+    env.reset(seed=1)  # back to the first machine: its attributes hold the second's, so again
+    assert env.unwrapped.rig.measurements == 3 and env.layer_report().measurements == 3
+    assert env.offset_mm == first  # the same machine and noise seed: the same calibration
+    base = env.unwrapped
+    np.testing.assert_array_equal(env.commands_mm,
+                                  base.nominal_command(base.targets_mm) + env.offset_mm)

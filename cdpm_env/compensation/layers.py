@@ -15,8 +15,10 @@ correction applied. At each reset a layer
    executes the compensated command.
 
 What a layer spent (rig measurements, model or objective evaluations, optimisation histories)
-is in its :class:`LayerReport`; :meth:`CommandLayer.reports` gives the whole chain's, innermost
-first, and :attr:`CommandLayer.commands_mm` the commands the env executes at zero action.
+is in its :meth:`CommandLayer.layer_report`; :meth:`CommandLayer.chain_reports` gives the whole
+chain's, innermost first, and :attr:`CommandLayer.commands_mm` the commands the env executes at
+zero action. A layer's findings (a self-check, a fit's summary) go in its ``report`` dict and are
+carried in its :class:`LayerReport` as ``details``.
 
 ``GridIDWCompensation(GeometricCompensation(env))`` is the paper's comprehensive method:
 the geometric layer sees the nominal commands and measures the rig with them; the grid layer sees
@@ -51,13 +53,14 @@ class LayerReport:
     ``measurements``: rig measurements of its calibration (counted once per rig);
     ``evaluations``: model or objective evaluations (identification fits, per-point
     optimisations); ``histories``: the best-so-far history of every per-point optimisation, in
-    the order they ran.
+    the order they ran; ``details``: the layer's own findings (its ``report`` dict).
     """
 
     layer: str
     measurements: int
     evaluations: int
     histories: tuple[np.ndarray, ...] = ()
+    details: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,10 @@ class CommandLayer(gym.Wrapper):
     ``calibrations`` maps :func:`rig_identity` to the layer's :class:`RigCalibration`; give the
     same mapping to a layer of the same configuration on a new env object of the same rig to
     reuse its calibration.
+
+    The earlier protocol still works: a subclass that overrides :meth:`calibrate` (state kept in
+    its own attributes) and ``command_for`` is calibrated again whenever the rig changes, as
+    before, and keeps no calibration of an earlier rig.
     """
 
     def __init__(self, env: gym.Env, calibrations: dict | None = None) -> None:
@@ -111,15 +118,31 @@ class CommandLayer(gym.Wrapper):
         self.calibrations: dict[str, RigCalibration] = {} if calibrations is None else calibrations
         self.calibration: RigCalibration | None = None
         self.commands_mm: np.ndarray | None = None
+        self.report: dict = {}  # the layer's findings, a subclass fills it
 
     # --- what a subclass implements ------------------------------------------------------
-    def measure(self, rig, targets_mm: np.ndarray, state: Any) -> Any:  # pragma: no cover
+    def measure(self, rig, targets_mm: np.ndarray, state: Any) -> Any:
         """Measure ``rig`` as the layer needs for ``targets_mm``; return the calibration state.
 
         ``state`` is the layer's state on this rig so far (``None`` the first time); a layer
-        that is calibrated returns it unchanged without measuring.
+        that is calibrated returns it unchanged without measuring. (Default: the earlier
+        protocol, :meth:`calibrate` once.)
         """
+        if not self._legacy_protocol():
+            raise NotImplementedError(f"{type(self).__name__} must implement measure()")
+        if state is None:
+            self.calibrate(rig)
+            return True
+        return state
+
+    def calibrate(self, rig) -> None:
+        """The earlier protocol: calibrate on ``rig`` into the layer's own attributes (a subclass
+        using it overrides ``command_for`` too). New layers implement :meth:`measure` and
+        :meth:`compute`."""
         raise NotImplementedError
+
+    def _legacy_protocol(self) -> bool:
+        return type(self).calibrate is not CommandLayer.calibrate
 
     def compute(self, points_mm: np.ndarray, state: Any) -> LayerCommands:  # pragma: no cover
         """The layer's commands for ``points_mm`` (n, 2) on the calibration ``state``."""
@@ -156,6 +179,8 @@ class CommandLayer(gym.Wrapper):
     def calibrate_on(self, rig, targets_mm: np.ndarray) -> RigCalibration:
         """This layer's calibration on ``rig``, measuring only what is missing for ``targets_mm``."""
         key = rig_identity(rig)
+        if self._legacy_protocol() and key not in self.calibrations:
+            self.calibrations.clear()  # its attributes hold only the latest rig's calibration
         cal = self.calibrations.get(key)
         before = rig.measurements
         state = self.measure(rig, targets_mm, None if cal is None else cal.state)
@@ -176,17 +201,16 @@ class CommandLayer(gym.Wrapper):
         """Rig measurements this layer spent calibrating on the current rig."""
         return 0 if self.calibration is None else self.calibration.measurements
 
-    @property
-    def report(self) -> LayerReport:
-        """What this layer has spent on the current rig."""
+    def layer_report(self) -> LayerReport:
+        """What this layer has spent on the current rig, and its findings."""
         cal = self._current()
         return LayerReport(type(self).__name__, cal.measurements, cal.evaluations,
-                           tuple(cal.histories))
+                           tuple(cal.histories), dict(self.report))
 
-    def reports(self) -> tuple[LayerReport, ...]:
+    def chain_reports(self) -> tuple[LayerReport, ...]:
         """The reports of the whole chain of compensator layers, innermost first."""
-        below = () if self.inner_layer is None else self.inner_layer.reports()
-        return (*below, self.report)
+        below = () if self.inner_layer is None else self.inner_layer.chain_reports()
+        return (*below, self.layer_report())
 
     def reset(self, **kwargs) -> tuple[Any, dict]:
         obs, info = self.env.reset(**kwargs)
