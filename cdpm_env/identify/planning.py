@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpm_env import validation
 from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     ElastostaticModel,
@@ -80,8 +81,10 @@ def candidate_grid(region_mm=None, grid_mm: float = DEFAULT_GRID_MM) -> np.ndarr
     if region_mm is None:
         region_mm = (-SQUARE_HALF_MM, SQUARE_HALF_MM, -SQUARE_HALF_MM, SQUARE_HALF_MM)
     x0, x1, y0, y1 = (float(v) for v in region_mm)
-    if not (x1 > x0 and y1 > y0) or not (np.isfinite(grid_mm) and grid_mm > 0):
-        raise ValueError(f"bad region {region_mm} or grid {grid_mm}")
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"region_mm must be (xmin, xmax, ymin, ymax) with xmin < xmax and "
+                         f"ymin < ymax, got {region_mm}")
+    grid_mm = validation.grid_size(grid_mm)
     xs = np.arange(x0, x1 + 1e-9, grid_mm)
     ys = np.arange(y0, y1 + 1e-9, grid_mm)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
