@@ -5,6 +5,7 @@ import pytest
 
 import optimizers
 from cdpm_env.compensation.layers import (
+    CACHED_POINT_SETS,
     CommandLayer,
     GeometricCompensation,
     GridIDWCompensation,
@@ -148,3 +149,18 @@ def test_a_layer_of_the_earlier_protocol_recalibrates_when_the_rig_changes():
     base = env.unwrapped
     np.testing.assert_array_equal(env.commands_mm,
                                   base.nominal_command(base.targets_mm) + env.offset_mm)
+
+
+def test_the_command_cache_is_bounded_and_the_evaluations_count_everything():
+    budget = 20
+    env = GeometricCompensation(CompensationEnv(rig_seed=1), solver="random", budget=budget)
+    env.reset(seed=0)
+    n_targets = len(env.unwrapped.targets_mm)
+    extra = CACHED_POINT_SETS + 4
+    rng = np.random.default_rng(5)
+    for _ in range(extra):
+        env.command_for(rng.uniform(-200.0, 200.0, (2, 2)))
+    report = env.layer_report()
+    assert report.evaluations == budget * (n_targets + 2 * extra)
+    assert len(env.calibration.commands) == CACHED_POINT_SETS
+    assert len(report.histories) == 2 * CACHED_POINT_SETS  # the targets' set was dropped first

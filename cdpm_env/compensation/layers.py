@@ -52,8 +52,9 @@ class LayerReport:
 
     ``measurements``: rig measurements of its calibration (counted once per rig);
     ``evaluations``: model or objective evaluations (identification fits, per-point
-    optimisations); ``histories``: the best-so-far history of every per-point optimisation, in
-    the order they ran; ``details``: the layer's own findings (its ``report`` dict).
+    optimisations); ``histories``: the best-so-far history of every per-point optimisation of
+    the point sets still cached (:data:`CACHED_POINT_SETS`), in the order they ran; ``details``:
+    the layer's own findings (its ``report`` dict).
     """
 
     layer: str
@@ -72,15 +73,25 @@ class LayerCommands:
     histories: tuple[np.ndarray, ...] = ()
 
 
+#: Point sets whose commands a layer keeps per rig (the oldest is dropped first): an episode's
+#: targets and a grid layer's vertices, with room for a few trajectories; bounded so that a
+#: random trajectory per episode does not grow without end.
+CACHED_POINT_SETS = 16
+
+
 @dataclass
 class RigCalibration:
-    """A layer's calibration on one rig: the fitted state and its costs so far."""
+    """A layer's calibration on one rig: the fitted state, its costs so far and the commands it
+    computed (``points.tobytes()`` -> :class:`LayerCommands`, at most :data:`CACHED_POINT_SETS`)."""
 
     state: Any
     measurements: int = 0
     evaluations: int = 0
-    histories: list = field(default_factory=list)
-    commands: dict = field(default_factory=dict)  # points.tobytes() -> (n, m) commands
+    commands: dict = field(default_factory=dict)
+
+    @property
+    def histories(self) -> tuple[np.ndarray, ...]:
+        return tuple(h for out in self.commands.values() for h in out.histories)
 
 
 def rig_identity(rig) -> str:
@@ -172,9 +183,10 @@ class CommandLayer(gym.Wrapper):
         if key not in cal.commands:
             out = self.compute(pts, cal.state)
             cal.evaluations += int(out.evaluations)
-            cal.histories.extend(out.histories)
-            cal.commands[key] = out.commands_mm
-        return cal.commands[key].copy()
+            if len(cal.commands) >= CACHED_POINT_SETS:
+                del cal.commands[next(iter(cal.commands))]  # dicts keep insertion order
+            cal.commands[key] = out
+        return cal.commands[key].commands_mm.copy()
 
     def calibrate_on(self, rig, targets_mm: np.ndarray) -> RigCalibration:
         """This layer's calibration on ``rig``, measuring only what is missing for ``targets_mm``."""
@@ -205,7 +217,7 @@ class CommandLayer(gym.Wrapper):
         """What this layer has spent on the current rig, and its findings."""
         cal = self._current()
         return LayerReport(type(self).__name__, cal.measurements, cal.evaluations,
-                           tuple(cal.histories), dict(self.report))
+                           cal.histories, dict(self.report))
 
     def chain_reports(self) -> tuple[LayerReport, ...]:
         """The reports of the whole chain of compensator layers, innermost first."""
@@ -536,6 +548,7 @@ class GridIDWCompensation(CommandLayer):
 
 
 __all__: Sequence[str] = [
+    "CACHED_POINT_SETS",
     "CommandLayer",
     "CorrectionProblem",
     "GeometricCompensation",
