@@ -156,7 +156,11 @@ def test_compensate_rejects_bad_trajectory(tmp_path, capsys):
     mech = load_scenario("li2023").mechanism
     plan = plan_measurements(mech, 12)
     meas = tmp_path / "measured.csv"
-    write_measured_csv(meas, plan.commands_mm, plan.points_mm)
+    # rig measurements (the planned points themselves fail the calibration's self-check: they
+    # are 2 noise sigmas from what any elastostatic model predicts, issue #11)
+    rig = Rig("li2023", truth_seed=3)
+    rig.reset()
+    write_measured_csv(meas, plan.commands_mm, rig.execute(plan.commands_mm).measured_mm)
     assert calibrate.main([RIG_TOML, str(meas), "--out", str(ident)]) == 0
     assert compensate.main([str(ident), str(t), "--out", str(out)]) == 2
     assert "line 3 (data row 2)" in capsys.readouterr().err

@@ -5,16 +5,26 @@ Identify the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_
 ``measured.csv`` the commands in execution order (from the home pose, as after a reset) and the
 measured positions (formats: :mod:`cdpm_env.cli.rigfiles`, ``docs/beyond_paper.md``). The output TOML
 holds ``[mechanism]`` as given, ``[identified]``, ``[uncertainty]`` (standard deviations) and
-``[identifiability]``. Bad input: a message naming the file, line and column on stderr, exit
-code 2, nothing written.
+``[identifiability]`` and ``[selfcheck]``. Bad input: a message naming the file, line and column
+on stderr, exit code 2, nothing written.
+
+Every identification ends with the self-check of :mod:`cdpm_env.identify.selfcheck`
+(convergence, the chi-square test of the residuals against the camera noise, parameter
+plausibility, conditioning). A failed check: the reason on stderr, exit code 3, nothing written;
+with ``--force`` the file is written anyway, with the failed checks in a header comment and in
+``[selfcheck]`` (``compensate`` refuses such a model).
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
+import numpy as np
+
 from cdpm_env.cli.rigfiles import (
+    RigIOError,
     atomic_write_text,
     identified_toml_text,
     read_measured_csv,
@@ -22,8 +32,21 @@ from cdpm_env.cli.rigfiles import (
     run_cli,
 )
 from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap, identify_elastostatic
+from cdpm_env.identify.selfcheck import SelfCheck, check_elastostatic
+from cdpm_env.values import cli_type
 
 DEFAULT_NOISE_SIGMA_MM = 0.16
+#: Exit code of a failed self-check (bad input files exit with 2).
+EXIT_SELFCHECK = 3
+
+
+class SelfCheckFailed(RuntimeError):
+    """The identification failed its self-check; ``check`` says which and why."""
+
+    def __init__(self, check: SelfCheck):
+        super().__init__(f"the identification failed its self-check: {check.reason}; nothing "
+                         "written (--force writes it anyway, marked as failed)")
+        self.check = check
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -31,39 +54,97 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("rig_toml")
     p.add_argument("measured_csv")
     p.add_argument("--out", required=True, help="identified TOML to write")
-    p.add_argument("--noise-sigma-mm", type=float, default=None,
-                   help="camera noise per axis (default: [sensor] of rig.toml, else 0.16)")
+    p.add_argument("--noise-sigma-mm", type=cli_type(gt=0.0), default=None,
+                   help="camera noise per axis, > 0 (default: [sensor] noise_sigma_mm of "
+                        "rig.toml, else 0.16)")
     p.add_argument("--fit", default=",".join(DEFAULT_FIT),
                    help=f"comma-separated groups from {list(GROUPS)}")
+    p.add_argument("--force", action="store_true",
+                   help="write the output even if the self-check fails (marked as failed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
-def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAULT_FIT):
-    """The CLI's work as a function: returns the identification (raises RigIOError/ValueError)."""
+def parse_fit(text: str) -> tuple[str, ...]:
+    """``--fit`` as a tuple of groups; an empty list or an unknown group is a ValueError."""
+    fit = tuple(dict.fromkeys(s.strip() for s in str(text).split(",") if s.strip()))
+    if not fit:
+        raise ValueError(f"--fit: give at least one group from {list(GROUPS)}")
+    unknown = [g for g in fit if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"--fit: unknown group(s) {unknown}; choose from {list(GROUPS)}")
+    return fit
+
+
+def noise_sigma_of(rig, rig_toml, noise_sigma_mm) -> float:
+    """The camera noise: the option, else ``[sensor] noise_sigma_mm`` (which must be > 0 for a
+    calibration), else :data:`DEFAULT_NOISE_SIGMA_MM`."""
+    if noise_sigma_mm is not None:
+        return float(noise_sigma_mm)
+    if rig.noise_sigma_mm is None:
+        return DEFAULT_NOISE_SIGMA_MM
+    if rig.noise_sigma_mm <= 0:
+        raise RigIOError(f"{rig_toml}: [sensor] noise_sigma_mm = {rig.noise_sigma_mm!r}: a "
+                         "calibration needs the camera noise > 0 (the residuals are weighed by "
+                         "it); give the real value or --noise-sigma-mm")
+    return float(rig.noise_sigma_mm)
+
+
+def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAULT_FIT,
+                    force: bool = False, progress: bool = False):
+    """The CLI's work as a function: returns ``(identification, self-check)``; raises
+    RigIOError/ValueError on bad input and :class:`SelfCheckFailed` (writing nothing) when the
+    self-check fails, unless ``force``."""
     rig = read_rig_toml(rig_toml)
-    fit = tuple(fit)
+    fit = parse_fit(",".join(fit)) if not isinstance(fit, str) else parse_fit(fit)
+    sigma = noise_sigma_of(rig, rig_toml, noise_sigma_mm)
+    if not (sigma > 0 and sigma < float("inf")):
+        raise ValueError(f"noise_sigma_mm must be finite and > 0, got {sigma!r}")
     k = ParameterMap.build(rig.mechanism.m, fit).G.shape[1]
     data = read_measured_csv(measured_csv, rig.mechanism, min_rows=(k + 1) // 2)
-    sigma = noise_sigma_mm if noise_sigma_mm is not None else (
-        rig.noise_sigma_mm if rig.noise_sigma_mm else DEFAULT_NOISE_SIGMA_MM)
-    ident = identify_elastostatic(
-        rig.mechanism, data.commands_mm, data.measured_mm, fit=fit,
-        noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm,
-    )
-    atomic_write_text(out, identified_toml_text(rig, ident))
-    return ident
+    try:
+        ident = identify_elastostatic(
+            rig.mechanism, data.commands_mm, data.measured_mm, fit=fit,
+            noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm,
+        )
+    except np.linalg.LinAlgError as exc:
+        raise RigIOError(f"{measured_csv}: the identification failed ({exc}): the data do not "
+                         "determine the model (degenerate commands or measured positions?)"
+                         ) from None
+    except ValueError as exc:
+        raise RigIOError(f"{measured_csv}: the identification failed: "
+                         f"{_one_based_rows(str(exc), data)}") from None
+    predicted = ident.model.predict(data.commands_mm)
+    check = check_elastostatic(ident, data.measured_mm, predicted)
+    if not check.passed and not force:
+        raise SelfCheckFailed(check)
+    atomic_write_text(out, identified_toml_text(rig, ident, check))
+    return ident, check
+
+
+def _one_based_rows(message: str, data) -> str:
+    """A library message's 0-based array row ``row K`` as the file's ``line L (data row K+1)``."""
+    def sub(mt):
+        r = int(mt.group(1))
+        return data.where(r) if 0 <= r < data.commands_mm.shape[0] else mt.group(0)
+
+    return re.sub(r"\brow (\d+)\b", sub, message)
 
 
 def main(argv=None) -> int:
     def work(args) -> str:
-        fit = tuple(s.strip() for s in args.fit.split(",") if s.strip())
-        ident = calibrate_files(args.rig_toml, args.measured_csv, args.out,
-                                noise_sigma_mm=args.noise_sigma_mm, fit=fit)
+        ident, check = calibrate_files(args.rig_toml, args.measured_csv, args.out,
+                                       noise_sigma_mm=args.noise_sigma_mm, fit=args.fit,
+                                       force=args.force, progress=not args.no_progress)
+        status = "self-check passed" if check.passed else (
+            "SELF-CHECK FAILED, written because of --force: " + check.reason)
         return (f"identified {len(ident.x)} parameters from {ident.n_measurements} measurements: "
-                f"rms residual {ident.rms_residual_mm:.4f} mm, condition number "
-                f"{ident.condition_number:.3g}, {len(ident.weak)} weak combination(s) -> {args.out}")
+                f"rms residual {ident.rms_residual_mm:.4f} mm, chi2 p = {check.p_value:.3g}, "
+                f"condition number {ident.condition_number:.3g}, {len(ident.weak)} weak "
+                f"combination(s); {status} -> {args.out}")
 
-    return run_cli("calibrate", _parser(), argv, work)
+    return run_cli("calibrate", _parser(), argv, work,
+                   extra_errors={SelfCheckFailed: EXIT_SELFCHECK})
 
 
 if __name__ == "__main__":

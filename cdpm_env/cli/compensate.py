@@ -4,8 +4,13 @@ Direction-aware compensated drive lengths for a trajectory (``x_mm,y_mm`` in exe
 executed from the home pose) on the model identified by ``python -m cdpm_env.calibrate``; the
 output CSV is ``x_mm,y_mm,c1..cm``. The commands are those of
 :func:`cdpm_env.compensation.elastostatic_layer.compensated_commands` (the same numbers as
-:class:`cdpm_env.compensation.elastostatic_layer.ElastostaticCompensation`). Bad input: a message naming the file, line
-and column on stderr, exit code 2, nothing written.
+:class:`cdpm_env.compensation.elastostatic_layer.ElastostaticCompensation`). Bad input: a message
+naming the file, line and column on stderr, exit code 2, nothing written.
+
+Refused, with exit code 2 and nothing written: a model whose ``[selfcheck]`` failed (written by
+``calibrate --force``) or that says ``converged = false``, a model whose parameters are
+implausible (:func:`cdpm_env.identify.selfcheck.check_model`), and a result with a command
+<= 0 or a cable that the model predicts slack (tension <= 0 at the pose the commands reach); the message names the target's row and line of ``trajectory.csv``.
 """
 
 from __future__ import annotations
@@ -13,14 +18,19 @@ from __future__ import annotations
 import argparse
 import sys
 
+import numpy as np
+
 from cdpm_env.cli.rigfiles import (
+    RigIOError,
     read_identified_toml,
-    read_trajectory_csv,
+    read_trajectory_table,
     run_cli,
     write_commands_csv,
 )
 from cdpm_env.compensation.elastostatic_layer import TENSION_REFERENCES, compensated_commands
 from cdpm_env.identify.elastostatic import DEFAULT_MIN_TENSION_N
+from cdpm_env.identify.selfcheck import check_model
+from cdpm_env.values import cli_type, number
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -29,19 +39,65 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("identified_toml")
     p.add_argument("trajectory_csv")
     p.add_argument("--out", required=True, help="commands CSV to write")
-    p.add_argument("--min-tension-N", type=float, default=DEFAULT_MIN_TENSION_N)
+    p.add_argument("--min-tension-N", type=cli_type(gt=0.0), default=DEFAULT_MIN_TENSION_N,
+                   help=f"lowest cable tension of the commands, > 0 (default "
+                        f"{DEFAULT_MIN_TENSION_N})")
     p.add_argument("--tension-reference", choices=TENSION_REFERENCES, default="calibration")
     return p
+
+
+def check_usable(path, rig) -> None:
+    """Refuse a model that failed its self-check, did not converge or is implausible."""
+    data = rig.data
+    sc = data.get("selfcheck")
+    if isinstance(sc, dict) and sc.get("passed") is not True:
+        failed = sc.get("failed", [])
+        raise RigIOError(f"{path}: this model failed its self-check ({', '.join(map(str, failed))}"
+                         "; written by calibrate --force): refusing to compensate with it")
+    if data["identified"].get("converged") is False:
+        raise RigIOError(f"{path}: [identified] converged = false: the identification did not "
+                         "converge; refusing to compensate with it")
+
+
+def check_commands(path, table, model, commands) -> None:
+    """Every command > 0, and no cable slack at the pose the model reaches."""
+    bad = np.argwhere(~(commands > 0))
+    if bad.size:
+        r, i = (int(v) for v in bad[0])
+        raise RigIOError(f"{path}: {table.where(r)}, target {table.values[r].tolist()}: the "
+                         f"command of cable {i + 1} is {float(commands[r, i])!r} mm <= 0 "
+                         "(the model cannot reach this target); nothing written")
+    eq = model.equilibrium(commands)
+    low = eq.slack | ~(eq.tensions_N > 0.0)
+    if np.any(low):
+        r, i = (int(v) for v in np.argwhere(low)[0])
+        raise RigIOError(f"{path}: {table.where(r)}, target {table.values[r].tolist()}: cable "
+                         f"{i + 1} would go slack (model tension {float(eq.tensions_N[r, i]):.4g} "
+                         f"N); nothing written")
 
 
 def compensate_files(identified_toml, trajectory_csv, out, *, min_tension_N=DEFAULT_MIN_TENSION_N,
                      tension_reference="calibration"):
     """The CLI's work as a function: returns the commands (n, m)."""
-    model, _ = read_identified_toml(identified_toml)
-    targets = read_trajectory_csv(trajectory_csv, model.mechanism)
-    commands = compensated_commands(model, targets, tension_reference=tension_reference,
-                                    min_tension_N=min_tension_N)
-    write_commands_csv(out, targets, commands)
+    min_tension_N = number(min_tension_N, "min_tension_N", gt=0.0)
+    model, rig = read_identified_toml(identified_toml)
+    check_usable(identified_toml, rig)
+    plaus = check_model(model)
+    if not plaus.passed:
+        raise RigIOError(f"{identified_toml}: implausible identified model: {plaus.message}; "
+                         "refusing to compensate with it")
+    table = read_trajectory_table(trajectory_csv, model.mechanism)
+    try:
+        commands = compensated_commands(model, table.values, tension_reference=tension_reference,
+                                        min_tension_N=min_tension_N)
+    except ValueError as exc:
+        msg = str(exc)
+        if msg.startswith("targets_mm row "):
+            r = int(msg.split()[2].rstrip(":"))
+            msg = f"{table.where(r)}{msg[msg.index(':'):]}"
+        raise RigIOError(f"{trajectory_csv}: {msg}") from None
+    check_commands(trajectory_csv, table, model, commands)
+    write_commands_csv(out, table.values, commands)
     return commands
 
 

@@ -15,28 +15,36 @@ Formats (see ``docs/beyond_paper.md``):
 * ``trajectory.csv``: ``x_mm,y_mm`` in execution order.
 * ``commands.csv``: ``x_mm,y_mm,c1..cm`` (written).
 
-Numbers are written with ``repr`` (shortest round-trip), so a file read back gives the same
-float64 values bit for bit.
+Numbers are written with ``repr`` (shortest round-trip; TOML by ``tomli-w``), so a file read
+back gives the same float64 values bit for bit. Values follow the strict rules of
+:mod:`cdpm_env.values` (a boolean or a string where a number belongs is rejected, naming the key).
+Row numbers in messages are 1-based data rows ("data row 1" is the first row under the header),
+with the file's line number beside them. A UTF-8 byte-order mark at the start of a file is
+ignored (spreadsheet programs write one).
+
+CSV files are read in chunks of :data:`CSV_CHUNK_ROWS` rows: each chunk's cells are converted to
+float64 at once and dropped, so the memory of a 200,000-row log is that of its numbers.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import math
 import re
 import sys
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tomllib
+import tomli_w
 
+from cdpm_env import values
 from cdpm_env.fileio import atomic_write
 from cdpm_env.identify.elastostatic import ElastostaticIdentification, ElastostaticModel
 from cdpm_env.identify.planning import nominal_commands
+from cdpm_env.identify.selfcheck import SelfCheck
 from cdpm_env.model.mechanism import MECHANISM_KEYS, Mechanism
-from cdpm_env.sim.scenario import toml_value
 
 
 class RigIOError(ValueError):
@@ -46,18 +54,25 @@ class RigIOError(ValueError):
 # --------------------------------------------------------------------------------------------
 # writing
 # --------------------------------------------------------------------------------------------
-def run_cli(name: str, parser, argv, work) -> int:
+def run_cli(name: str, parser, argv, work, extra_errors: dict | None = None) -> int:
     """Run a command-line tool: parse ``argv``, call ``work(args) -> message``; a bad input
-    (:class:`RigIOError`, ``ValueError``, ``OSError``) is printed on stderr with exit code 2."""
+    (:class:`RigIOError`, ``ValueError``, ``OSError``) is printed on stderr with exit code 2;
+    ``extra_errors`` maps further exception classes to their exit codes."""
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
     try:
         message = work(args)
-    except (RigIOError, ValueError, OSError) as exc:
+    except tuple(extra_errors or ()) as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return next(code for cls, code in extra_errors.items() if isinstance(exc, cls))
+    except (RigIOError, ValueError, OSError, np.linalg.LinAlgError) as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted; nothing written", file=sys.stderr)
+        return 130
     print(message)
     return 0
 
@@ -67,8 +82,24 @@ def atomic_write_text(path, text: str) -> None:
     atomic_write(path, text)
 
 
-def _table(name: str, items: dict) -> str:
-    return f"\n[{name}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in items.items())
+def plain_tree(obj):
+    """``obj`` with numpy arrays and scalars as Python lists and numbers (what ``tomli-w``
+    writes)."""
+    if isinstance(obj, dict):
+        return {str(k): plain_tree(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain_tree(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return plain_tree(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def toml_text(data: dict) -> str:
+    """TOML text of nested dicts (``tomli-w``; floats shortest round-trip, nan and inf spelled as
+    TOML spells them)."""
+    return tomli_w.dumps(plain_tree(data))
 
 
 def _csv_text(header: list[str], rows: np.ndarray) -> str:
@@ -96,15 +127,19 @@ def write_commands_csv(path, targets_mm, commands_mm) -> None:
     atomic_write_text(path, _csv_text(header, np.hstack([P, c])))
 
 
-def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification) -> str:
-    """The identified TOML: [mechanism] as given, [identified], [uncertainty], [identifiability]."""
+def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification,
+                         check: SelfCheck | None = None) -> str:
+    """The identified TOML: [mechanism] as given, [identified], [uncertainty],
+    [identifiability] and [selfcheck]. A failed check is also stated in a header comment."""
     mdl = ident.model
-    out = "# written by python -m cdpm_env.calibrate (cdpm_env.cli.rigfiles)\n"
-    out += f"name = {toml_value(rig.name)}\n"
-    out += _table("mechanism", rig.mechanism.to_mapping())
-    out += _table(
-        "identified",
-        {
+    head = "# written by python -m cdpm_env.calibrate (cdpm_env.cli.rigfiles)\n"
+    if check is not None and not check.passed:
+        head += ("# SELF-CHECK FAILED (written with --force; compensate refuses this model):\n"
+                 + "".join(f"#   {c.name}: {c.message}\n" for c in check.failed))
+    data = {
+        "name": rig.name,
+        "mechanism": rig.mechanism.to_mapping(),
+        "identified": {
             "anchors_mm": mdl.anchors_mm,
             "zero_length_mm": mdl.zero_length_mm,
             "EA_N": mdl.EA_N,
@@ -116,19 +151,18 @@ def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification) -> str
             "rms_residual_mm": ident.rms_residual_mm,
             "converged": bool(ident.success),
         },
-    )
-    out += _table("uncertainty", {k: np.asarray(v) for k, v in ident.std.items()})
-    out += _table(
-        "identifiability",
-        {
+        "uncertainty": {k: np.asarray(v) for k, v in ident.std.items()},
+        "identifiability": {
             "singular_values": ident.singular_values,
             "condition_number": ident.condition_number,
             "weak": list(ident.weak),
             "note": "singular values of the whitened data Jacobian in prior-scaled coordinates; "
                     "weak = combinations the data determine less well than the prior",
         },
-    )
-    return out
+    }
+    if check is not None:
+        data["selfcheck"] = check.to_mapping()
+    return head + toml_text(data)
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,21 +183,22 @@ def _load_toml(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise RigIOError(f"{path}: no such file")
-    with open(path, "rb") as fh:
-        try:
-            return tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise RigIOError(f"{path}: invalid TOML: {exc}") from None
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise RigIOError(f"{path}: not a UTF-8 text file ({exc})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigIOError(f"{path}: invalid TOML: {exc}") from None
 
 
 def _toml_number(path, where, key, v, *, positive=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise RigIOError(f"{path}: {where} {key} must be a number, got {v!r}")
-    f = float(v)
-    if not math.isfinite(f) or f < 0 or (positive and f == 0):
-        raise RigIOError(f"{path}: {where} {key} must be finite and {'> 0' if positive else '>= 0'}"
-                         f", got {f}")
-    return f
+    try:
+        return values.number(v, key, where, **({"gt": 0.0} if positive else {"ge": 0.0}))
+    except ValueError as exc:
+        raise RigIOError(f"{path}: {exc}") from None
 
 
 def read_rig_toml(path) -> RigFile:
@@ -202,14 +237,9 @@ def read_rig_toml(path) -> RigFile:
 
 def _array(path, where, key, v, shape) -> np.ndarray:
     try:
-        a = np.array(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise RigIOError(f"{path}: {where} {key} must be an array of numbers") from None
-    if a.shape != shape:
-        raise RigIOError(f"{path}: {where} {key} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise RigIOError(f"{path}: {where} {key} has non-finite entries")
-    return a
+        return values.array(v, key, where, shape=shape)
+    except ValueError as exc:
+        raise RigIOError(f"{path}: {exc}") from None
 
 
 def read_identified_toml(path) -> tuple[ElastostaticModel, RigFile]:
@@ -235,60 +265,110 @@ def read_identified_toml(path) -> tuple[ElastostaticModel, RigFile]:
 
 
 _CABLE = re.compile(r"^c([0-9]+)$")
+#: Data rows converted to numbers at once while a CSV file is read.
+CSV_CHUNK_ROWS = 20_000
 
 
-def _read_csv(path) -> tuple[list[str], list[tuple[int, list[str]]], int]:
-    path = Path(path)
-    if not path.is_file():
-        raise RigIOError(f"{path}: no such file")
-    with open(path, newline="") as fh:
-        try:
-            text = fh.read()
-        except UnicodeDecodeError as exc:
-            raise RigIOError(f"{path}: not a text file ({exc})") from None
-    reader = csv.reader(io.StringIO(text))
-    header = None
-    rows = []
-    for cells in reader:
-        if not cells or all(not c.strip() for c in cells):
-            continue
-        if header is None:
-            header = [c.strip() for c in cells]
-            header_line = reader.line_num
-            continue
-        rows.append((reader.line_num, cells))
-    if header is None:
-        raise RigIOError(f"{path}: empty file (no header row)")
+@dataclass(frozen=True)
+class CsvTable:
+    """The numbers of the chosen columns of a CSV file: ``values`` (n, k) float64, ``lines``
+    (n,) the file line of each data row, the ``header`` and its line."""
+
+    header: list
+    header_line: int
+    columns: list
+    values: np.ndarray
+    lines: np.ndarray
+
+    def where(self, r: int, col: str | None = None) -> str:
+        """``line L (data row r+1)[, column j 'name']`` for the 0-based data row ``r``."""
+        out = f"line {int(self.lines[r])} (data row {r + 1})"
+        if col is not None:
+            out += f", column {self.header.index(col) + 1} {col!r}"
+        return out
+
+
+def _check_header(path, header, line) -> None:
     seen = {}
     for j, h in enumerate(header):
         if not h:
-            raise RigIOError(f"{path}: line {header_line}, column {j + 1}: empty column name")
+            raise RigIOError(f"{path}: line {line}, column {j + 1}: empty column name")
         if h in seen:
-            raise RigIOError(f"{path}: line {header_line}, column {j + 1}: duplicate column "
+            raise RigIOError(f"{path}: line {line}, column {j + 1}: duplicate column "
                              f"{h!r} (also column {seen[h] + 1})")
         seen[h] = j
-    return header, rows, header_line
 
 
-def _numbers(path, header, rows, cols: list[str]) -> np.ndarray:
-    idx = [header.index(c) for c in cols]
-    out = np.empty((len(rows), len(cols)))
-    for r, (line, cells) in enumerate(rows):
-        if len(cells) != len(header):
-            raise RigIOError(f"{path}: line {line} (data row {r + 1}) has {len(cells)} cells, "
-                             f"the header has {len(header)} columns")
-        for k, j in enumerate(idx):
-            cell = cells[j].strip()
+def _convert(path, header, idx, cells: list, lines: list, first_row: int) -> np.ndarray:
+    """The float64 numbers of a chunk of rows (C-speed); on a bad cell, find and name it."""
+    try:
+        out = np.array(cells, dtype=np.float64).reshape(len(cells), len(idx))
+    except ValueError:
+        out = None
+    if out is not None and np.all(np.isfinite(out)):
+        return out
+    for r, row in enumerate(cells):
+        for k, cell in enumerate(row):
+            j = idx[k]
             try:
                 v = float(cell)
             except ValueError:
-                raise RigIOError(f"{path}: line {line} (data row {r + 1}), column {j + 1} "
-                                 f"{header[j]!r}: {cell!r} is not a number") from None
-            if not math.isfinite(v):
-                raise RigIOError(f"{path}: line {line} (data row {r + 1}), column {j + 1} "
-                                 f"{header[j]!r}: {cell!r} is not finite")
-            out[r, k] = v
-    return out
+                raise RigIOError(f"{path}: line {lines[r]} (data row {first_row + r + 1}), column "
+                                 f"{j + 1} {header[j]!r}: {cell.strip()!r} is not a number"
+                                 ) from None
+            if not np.isfinite(v):
+                raise RigIOError(f"{path}: line {lines[r]} (data row {first_row + r + 1}), column "
+                                 f"{j + 1} {header[j]!r}: {cell.strip()!r} is not finite")
+    raise AssertionError("unreachable: a chunk failed to convert but every cell converts")
+
+
+def _read_csv(path, choose_columns) -> CsvTable:
+    """Read a CSV file in chunks: the header (blank lines skipped, a BOM ignored), then
+    ``choose_columns(header, header_line) -> [column names]`` (which raises on a bad header), then
+    the numbers of those columns."""
+    path = Path(path)
+    if not path.is_file():
+        raise RigIOError(f"{path}: no such file")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            header, hl = None, 0
+            for cells in reader:
+                if cells and any(c.strip() for c in cells):
+                    header, hl = [c.strip() for c in cells], reader.line_num
+                    break
+            if header is None:
+                raise RigIOError(f"{path}: empty file (no header row)")
+            _check_header(path, header, hl)
+            cols = list(choose_columns(header, hl))
+            idx = [header.index(c) for c in cols]
+            chunks, all_lines = [], []
+            cells_buf, lines_buf, n = [], [], 0
+            width = len(header)
+            for cells in reader:
+                if not cells or (len(cells) != width and not any(c.strip() for c in cells)):
+                    continue
+                if len(cells) != width:
+                    raise RigIOError(f"{path}: line {reader.line_num} (data row "
+                                     f"{n + len(cells_buf) + 1}) has {len(cells)} cells, the "
+                                     f"header has {width} columns")
+                cells_buf.append([cells[j] for j in idx])
+                lines_buf.append(reader.line_num)
+                if len(cells_buf) >= CSV_CHUNK_ROWS:
+                    chunks.append(_convert(path, header, idx, cells_buf, lines_buf, n))
+                    all_lines.append(np.asarray(lines_buf, dtype=np.int64))
+                    n += len(cells_buf)
+                    cells_buf, lines_buf = [], []
+            if cells_buf:
+                chunks.append(_convert(path, header, idx, cells_buf, lines_buf, n))
+                all_lines.append(np.asarray(lines_buf, dtype=np.int64))
+    except UnicodeDecodeError as exc:
+        raise RigIOError(f"{path}: not a UTF-8 text file ({exc})") from None
+    except csv.Error as exc:
+        raise RigIOError(f"{path}: malformed CSV: {exc}") from None
+    vals = np.concatenate(chunks) if chunks else np.empty((0, len(cols)))
+    lines = np.concatenate(all_lines) if all_lines else np.empty(0, dtype=np.int64)
+    return CsvTable(header, hl, cols, vals, lines)
 
 
 def _check_columns(path, header, allowed: list[str], line: int = 1) -> None:
@@ -301,89 +381,114 @@ def _check_columns(path, header, allowed: list[str], line: int = 1) -> None:
 @dataclass(frozen=True)
 class MeasuredData:
     """``commands_mm`` (N, m) in execution order, ``measured_mm`` (N, 2), ``kind`` of input
-    (``"lengths"`` for c1..cm, ``"positions"`` for x_cmd_mm,y_cmd_mm)."""
+    (``"lengths"`` for c1..cm, ``"positions"`` for x_cmd_mm,y_cmd_mm), ``lines`` (N,) the file
+    line of each row."""
 
     commands_mm: np.ndarray
     measured_mm: np.ndarray
     kind: str
+    lines: np.ndarray | None = None
+
+    def where(self, r: int) -> str:
+        """``line L (data row r+1)`` of the 0-based row ``r``."""
+        if self.lines is None:
+            return f"data row {r + 1}"
+        return f"line {int(self.lines[r])} (data row {r + 1})"
+
+
+def _measured_columns(path, m: int):
+    def choose(header, hl):
+        cable_cols = sorted((int(mt.group(1)), h) for h in header if (mt := _CABLE.match(h)))
+        has_pos = [h for h in ("x_cmd_mm", "y_cmd_mm") if h in header]
+        meas = ["x_meas_mm", "y_meas_mm"]
+        if cable_cols and has_pos:
+            raise RigIOError(f"{path}: line {hl}: give either cable columns c1..c{m} or "
+                             "x_cmd_mm,y_cmd_mm, not both")
+        if cable_cols:
+            nums = [i for i, _ in cable_cols]
+            if nums != list(range(1, len(nums) + 1)):
+                raise RigIOError(f"{path}: line {hl}: cable columns must be c1..c{len(nums)} "
+                                 f"without gaps, got {[h for _, h in cable_cols]}")
+            if len(nums) != m:
+                raise RigIOError(f"{path}: line {hl}: {len(nums)} cable columns c1..c{len(nums)} "
+                                 f"but the rig has m = {m} cables (c1..c{m})")
+            cmd_cols = [f"c{i}" for i in range(1, m + 1)]
+        else:
+            if len(has_pos) == 1:
+                other = ({"x_cmd_mm", "y_cmd_mm"} - set(has_pos)).pop()
+                raise RigIOError(f"{path}: line {hl}: missing column {other!r}")
+            if not has_pos:
+                raise RigIOError(f"{path}: line {hl}: missing the command columns: c1..c{m} "
+                                 "(drive lengths) or x_cmd_mm,y_cmd_mm (commanded positions)")
+            cmd_cols = ["x_cmd_mm", "y_cmd_mm"]
+        for h in meas:
+            if h not in header:
+                raise RigIOError(f"{path}: line {hl}: missing column {h!r}")
+        _check_columns(path, header, cmd_cols + meas, hl)
+        return cmd_cols + meas
+
+    return choose
 
 
 def read_measured_csv(path, mechanism: Mechanism, *, min_rows: int = 1) -> MeasuredData:
     """Read ``measured.csv`` (module docstring); ``min_rows``: fewest data rows accepted."""
-    header, rows, hl = _read_csv(path)
     m = mechanism.m
-    cable_cols = sorted((int(mt.group(1)), h) for h in header if (mt := _CABLE.match(h)))
-    has_pos = [h for h in ("x_cmd_mm", "y_cmd_mm") if h in header]
-    meas = ["x_meas_mm", "y_meas_mm"]
-    if cable_cols and has_pos:
-        raise RigIOError(f"{path}: line {hl}: give either cable columns c1..c{m} or x_cmd_mm,y_cmd_mm,"
-                         " not both")
-    if cable_cols:
-        nums = [i for i, _ in cable_cols]
-        if nums != list(range(1, len(nums) + 1)):
-            raise RigIOError(f"{path}: line {hl}: cable columns must be c1..c{len(nums)} without gaps, "
-                             f"got {[h for _, h in cable_cols]}")
-        if len(nums) != m:
-            raise RigIOError(f"{path}: line {hl}: {len(nums)} cable columns c1..c{len(nums)} but the rig "
-                             f"has m = {m} cables (c1..c{m})")
-        cmd_cols = [f"c{i}" for i in range(1, m + 1)]
-        kind = "lengths"
-    else:
-        if len(has_pos) == 1:
-            other = ({"x_cmd_mm", "y_cmd_mm"} - set(has_pos)).pop()
-            raise RigIOError(f"{path}: line {hl}: missing column {other!r}")
-        if not has_pos:
-            raise RigIOError(f"{path}: line {hl}: missing the command columns: c1..c{m} (drive "
-                             "lengths) or x_cmd_mm,y_cmd_mm (commanded positions)")
-        cmd_cols = ["x_cmd_mm", "y_cmd_mm"]
-        kind = "positions"
-    for h in meas:
-        if h not in header:
-            raise RigIOError(f"{path}: line {hl}: missing column {h!r}")
-    _check_columns(path, header, cmd_cols + meas, hl)
-    if len(rows) < min_rows:
-        raise RigIOError(f"{path}: {len(rows)} data row(s); at least {min_rows} are needed to "
+    t = _read_csv(path, _measured_columns(path, m))
+    cmd_cols = t.columns[:-2]
+    kind = "positions" if cmd_cols == ["x_cmd_mm", "y_cmd_mm"] else "lengths"
+    n = t.values.shape[0]
+    if n < min_rows:
+        raise RigIOError(f"{path}: {n} data row(s); at least {min_rows} are needed to "
                          "identify the model")
-    cmd = _numbers(path, header, rows, cmd_cols)
-    y = _numbers(path, header, rows, meas)
+    cmd = np.ascontiguousarray(t.values[:, :-2])
+    y = np.ascontiguousarray(t.values[:, -2:])
     if kind == "lengths":
         bad = np.argwhere(cmd <= 0)
         if bad.size:
-            r, k = bad[0]
-            j = header.index(cmd_cols[k])
-            raise RigIOError(f"{path}: line {rows[r][0]} (data row {r + 1}), column {j + 1} "
-                             f"{cmd_cols[k]!r}: drive length {cmd[r, k]!r} must be > 0")
+            r, k = (int(i) for i in bad[0])
+            raise RigIOError(f"{path}: {t.where(r, cmd_cols[k])}: drive length "
+                             f"{float(cmd[r, k])!r} must be > 0")
     else:
         inside = mechanism.contains(cmd, margin_mm=1.0)
         if not np.all(inside):
             r = int(np.flatnonzero(~inside)[0])
-            raise RigIOError(f"{path}: line {rows[r][0]} (data row {r + 1}), columns x_cmd_mm,"
-                             f"y_cmd_mm: {cmd[r].tolist()} is outside the workspace")
+            raise RigIOError(f"{path}: {t.where(r)}, columns x_cmd_mm,y_cmd_mm: "
+                             f"{cmd[r].tolist()} is outside the workspace")
         cmd = nominal_commands(mechanism, cmd)
-    return MeasuredData(cmd, y, kind)
+    return MeasuredData(cmd, y, kind, t.lines)
 
 
 def read_trajectory_csv(path, mechanism: Mechanism | None = None) -> np.ndarray:
     """Read ``trajectory.csv`` (``x_mm,y_mm``), (n, 2); with ``mechanism`` the points must lie in
     its workspace (1 mm inside the exit points' convex hull)."""
-    header, rows, hl = _read_csv(path)
-    for h in ("x_mm", "y_mm"):
-        if h not in header:
-            raise RigIOError(f"{path}: line {hl}: missing column {h!r}")
-    _check_columns(path, header, ["x_mm", "y_mm"], hl)
-    if not rows:
+    return read_trajectory_table(path, mechanism).values
+
+
+def read_trajectory_table(path, mechanism: Mechanism | None = None) -> CsvTable:
+    """:func:`read_trajectory_csv` with the file lines of the rows (:class:`CsvTable`)."""
+
+    def choose(header, hl):
+        for h in ("x_mm", "y_mm"):
+            if h not in header:
+                raise RigIOError(f"{path}: line {hl}: missing column {h!r}")
+        _check_columns(path, header, ["x_mm", "y_mm"], hl)
+        return ["x_mm", "y_mm"]
+
+    t = _read_csv(path, choose)
+    if t.values.shape[0] == 0:
         raise RigIOError(f"{path}: no data rows")
-    P = _numbers(path, header, rows, ["x_mm", "y_mm"])
     if mechanism is not None:
-        inside = mechanism.contains(P, margin_mm=1.0)
+        inside = mechanism.contains(t.values, margin_mm=1.0)
         if not np.all(inside):
             r = int(np.flatnonzero(~inside)[0])
-            raise RigIOError(f"{path}: line {rows[r][0]} (data row {r + 1}), columns x_mm,y_mm: "
-                             f"{P[r].tolist()} is outside the workspace")
-    return P
+            raise RigIOError(f"{path}: {t.where(r)}, columns x_mm,y_mm: "
+                             f"{t.values[r].tolist()} is outside the workspace")
+    return t
 
 
 __all__ = [
+    "CSV_CHUNK_ROWS",
+    "CsvTable",
     "MeasuredData",
     "RigFile",
     "RigIOError",
@@ -393,6 +498,8 @@ __all__ = [
     "read_measured_csv",
     "read_rig_toml",
     "read_trajectory_csv",
+    "read_trajectory_table",
+    "toml_text",
     "write_commands_csv",
     "write_measured_csv",
 ]

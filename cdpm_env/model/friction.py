@@ -11,11 +11,13 @@ sticks (delta follows -c), at the bound it slides:
 Paying out (c increasing) drives delta to -b, reeling in drives it to +b. The free length the
 statics see is ``l0 = c + dl + delta``.
 
-Why there is a Python loop (in :func:`play_operator` and :func:`play_operator_with_derivative`): the recurrence is a clipped running sum; the clip at step k depends on
-the clipped state of step k - 1, so it is not an associative scan that numpy could vectorise over
-k (a cumulative sum followed by one clip is wrong as soon as the bound is hit twice). The loop over
-the n commands is the only Python loop; each step is a handful of numpy operations on (m,) arrays,
-O(n) tiny operations (about 1 microsecond each), negligible beside the equilibrium solve.
+No Python loop over the commands: each step is the clamp ``g -> clip(g, lo_k, hi_k)`` of the
+material reference ``g = c + delta`` to ``[c_k - b, c_k + b]``, and clamps are closed under
+composition, ``clip(clip(x, a1, b1), a2, b2) = clip(x, clip(a1, a2, b2), clip(b1, a2, b2))``
+(both sides are monotone in x and agree below a1, above b1 and in between). Function composition
+is associative, so the n prefix compositions come from a parallel prefix scan (Hillis & Steele
+1986, "Data parallel algorithms", CACM 29(12)) in ceil(log2 n) batched numpy steps, with only
+min/max operations: the numbers are the sequential recurrence's, bit for bit.
 """
 
 from __future__ import annotations
@@ -79,12 +81,7 @@ def play_operator(
         return out, state
     # delta[k] = clip(delta[k-1] + c[k-1] - c[k], -b, b); written as a running "anchor"
     # g = c + delta (the effector-side material reference), clipped to [c - b, c + b].
-    g = state.last_command_mm + state.delta_mm
-    lo = c - b
-    hi = c + b
-    for k in range(n):
-        g = np.minimum(np.maximum(g, lo[k]), hi[k])
-        out[k] = g
+    out = clamp_scan(state.last_command_mm + state.delta_mm, c - b, c + b)
     out -= c
     np.clip(out, -b, b, out=out)  # guard the last ulp of g - c
     return out, PlayState(out[-1].copy(), c[-1].copy())
@@ -104,18 +101,39 @@ def play_operator_with_derivative(
     D = np.empty((n, m))
     if n == 0:
         return out, D, state
-    g = state.last_command_mm + state.delta_mm
-    d = np.zeros(m)
+    g0 = state.last_command_mm + state.delta_mm
     lo = c - b
     hi = c + b
-    for k in range(n):
-        d = np.where(g < lo[k], -1.0, np.where(g > hi[k], 1.0, d))
-        g = np.minimum(np.maximum(g, lo[k]), hi[k])
-        out[k] = g
-        D[k] = d
+    out = clamp_scan(g0, lo, hi)
+    # d delta / d b follows the last clamp that was active (strictly): -1 at lo, +1 at hi
+    prev = np.vstack([g0[None, :], out[:-1]])
+    event = np.where(prev < lo, -1.0, np.where(prev > hi, 1.0, 0.0))
+    rows = np.where(event != 0.0, np.arange(n)[:, None], -1)
+    last = np.maximum.accumulate(rows, axis=0)
+    D = np.where(last >= 0, np.take_along_axis(event, np.maximum(last, 0), axis=0), 0.0)
     out -= c
     np.clip(out, -b, b, out=out)
     return out, D, PlayState(out[-1].copy(), c[-1].copy())
+
+
+def clamp_scan(g0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``g[k] = clip(g[k-1], lo[k], hi[k])`` from ``g[-1] = g0`` (m,), for (n, m) bounds with
+    ``lo <= hi``: the prefix compositions of the clamps by a Hillis-Steele scan (module
+    docstring), then applied to g0. Exact (min/max only)."""
+    A = np.array(lo, dtype=np.float64)
+    B = np.array(hi, dtype=np.float64)
+    n = A.shape[0]
+    s = 1
+    while s < n:
+        # prefix k composes [k-2s+1, k-s] (first) with [k-s+1, k] (then)
+        a_prev, b_prev = A[:-s], B[:-s]
+        a_cur, b_cur = A[s:], B[s:]
+        new_a = np.minimum(np.maximum(a_prev, a_cur), b_cur)
+        new_b = np.minimum(np.maximum(b_prev, a_cur), b_cur)
+        A[s:] = new_a
+        B[s:] = new_b
+        s *= 2
+    return np.minimum(np.maximum(np.asarray(g0, dtype=np.float64)[None, :], A), B)
 
 
 def _validated(commands, half_width, state: PlayState) -> tuple[np.ndarray, np.ndarray]:

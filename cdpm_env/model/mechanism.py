@@ -12,13 +12,15 @@ exact carries about ``T_pre`` when the end-effector sits at the commanded point.
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
+
+from cdpm_env.values import number
 
 GRAVITY_M_S2 = 9.81
 
@@ -43,16 +45,8 @@ MECHANISM_KEYS = ("anchors_mm", "mass_kg", "cable_EA_N", "pretension_N")
 
 
 def _finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not np.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v}")
-    if v < 0 or (v == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be {bound}, got {v}")
-    return v
+    """The strict value rule (:func:`cdpm_env.values.number`): a number, finite, > 0 (>= 0)."""
+    return number(value, name, ge=0.0) if allow_zero else number(value, name, gt=0.0)
 
 
 def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:

@@ -39,6 +39,7 @@ order (all draws are made even when a sigma is 0, so changing one sigma never sh
 from __future__ import annotations
 
 import math
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -46,10 +47,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from cdpm_env.model.friction import half_width_mm
 from cdpm_env.model.mechanism import Mechanism, check_table_keys, weight_of
+from cdpm_env.values import number
 
 TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
 TRUTH_KEYS = (
@@ -89,14 +90,8 @@ def toml_value(v: Any) -> str:
 
 
 def _number(where: str, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{where} {key} must be a number, got {value!r}")  # noqa: TRY004 (bad scenario input is a ValueError by contract)
-    v = float(value)
-    if not np.isfinite(v):
-        raise ValueError(f"{where} {key} must be finite, got {v}")
-    if v < 0:
-        raise ValueError(f"{where} {key} must be >= 0, got {v}")
-    return v
+    """The strict value rule (:func:`cdpm_env.values.number`): a number, finite, >= 0."""
+    return number(value, key, where, ge=0.0)
 
 
 def _check_table(where: str, table: Any, keys: tuple[str, ...]) -> dict[str, float]:
