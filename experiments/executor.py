@@ -13,6 +13,17 @@
 Dask is an optional extra (``pip install '.[dask]'``). Cells are pure, and :func:`run_cells`
 returns the records in the order of the specs, never in completion order, so the same cells give
 the same numbers bit for bit on every executor.
+
+Reliability (issue #11):
+
+- workers die with their parent: every process-pool worker, and every worker and nanny of a local
+  Dask cluster, runs a watcher thread that ends the process (``os._exit``) within
+  :data:`PARENT_POLL_S` of the parent process disappearing (a SIGKILL of the compare included);
+- a Dask run with no live worker for ``no_worker_timeout_s`` (default
+  :data:`DEFAULT_NO_WORKER_TIMEOUT_S`) stops with :class:`NoLiveWorkers`; a process worker that
+  dies stops the run with :class:`WorkerDied`; the finished cells stay cached either way;
+- an interrupt (one Ctrl-C) harvests and caches the cells already finished, cancels the rest and
+  aborts the executor (its ``abort()``): its workers are terminated, not waited for.
 """
 
 from __future__ import annotations
@@ -23,7 +34,10 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from experiments.cache import CellCache, normalize_record
@@ -44,6 +58,14 @@ DASK_MISSING = (
     "`pip install '.[dask]'` (or `pip install 'dask[distributed]'`), "
     "or use --executor process"
 )
+
+
+#: How often a worker checks that its parent is alive, s.
+PARENT_POLL_S = 0.5
+#: A Dask run with no live worker for this long stops (``--no-worker-timeout-s``), s.
+DEFAULT_NO_WORKER_TIMEOUT_S = 60.0
+#: How long a connection to a Dask scheduler may take, s.
+DASK_CONNECT_TIMEOUT_S = 10.0
 
 
 class DaskMissingError(ImportError):
@@ -81,15 +103,42 @@ def _init_worker() -> None:
             torch.set_num_threads(1)
 
 
-def _init_process_worker() -> None:
-    """Pool worker initialiser: as :func:`_init_worker`, and Ctrl-C is left to the parent.
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - a pid reused by another user's process
+        return False
+    return True
 
-    The parent cancels the pending cells and waits for the running ones; workers that died on
+
+def watch_parent(pid: int | None = None, poll_s: float = PARENT_POLL_S) -> None:
+    """Start a daemon thread that ends this process when process ``pid`` (default: the parent)
+    is gone: the parent pid changes (re-parenting) or ``pid`` no longer exists."""
+    ppid = os.getppid()
+    target = ppid if pid is None else int(pid)
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != ppid or not _pid_alive(target):
+                os._exit(70)
+
+    threading.Thread(target=watch, name="watch-parent", daemon=True).start()
+
+
+def _init_process_worker() -> None:
+    """Pool worker initialiser: as :func:`_init_worker`, Ctrl-C is left to the parent, and the
+    worker ends itself when the parent dies (:func:`watch_parent`).
+
+    The parent harvests the finished cells and terminates the workers; workers that died on
     SIGINT would break the pool and print a traceback each.
     """
     _init_worker()
     with contextlib.suppress(ValueError, OSError):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    watch_parent()
 
 
 class SpawnProcessExecutor(cf.ProcessPoolExecutor):
@@ -108,6 +157,23 @@ class SpawnProcessExecutor(cf.ProcessPoolExecutor):
     def submit(self, fn, /, *args, **kwargs):
         with _single_thread_environ():
             return super().submit(fn, *args, **kwargs)
+
+    def worker_pids(self) -> list[int]:
+        return [p.pid for p in list((self._processes or {}).values())]
+
+    def abort(self) -> None:
+        """Cancel what has not started and terminate the workers now (no waiting)."""
+        procs = list((self._processes or {}).values())
+        self.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.terminate()
+        deadline = time.monotonic() + 3.0
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.join(max(0.0, deadline - time.monotonic()))
+                if p.is_alive():
+                    p.kill()
 
 
 class SerialExecutor(cf.Executor):
@@ -133,6 +199,9 @@ class SerialExecutor(cf.Executor):
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         self._shutdown = True
 
+    def abort(self) -> None:
+        self._shutdown = True
+
 
 class DaskExecutor(cf.Executor):
     """``Client.get_executor()`` of a Dask client; shutting it down closes what it opened.
@@ -147,6 +216,7 @@ class DaskExecutor(cf.Executor):
         except ImportError as exc:  # pragma: no cover - depends on the install
             raise DaskMissingError(DASK_MISSING) from exc
         self.cluster = None
+        self.address = address
         if address is None:
             with _single_thread_environ():
                 self.cluster = LocalCluster(n_workers=workers or default_workers(),
@@ -154,9 +224,24 @@ class DaskExecutor(cf.Executor):
                                             dashboard_address=None)
             self.client = Client(self.cluster)
         else:
-            self.client = Client(address)
+            try:
+                self.client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError) as exc:
+                raise ExecutorUnavailable(
+                    f"executor: cannot reach the Dask scheduler at {address} within "
+                    f"{DASK_CONNECT_TIMEOUT_S:g} s ({type(exc).__name__}: {exc}); is it "
+                    "running?") from None
         with contextlib.suppress(Exception):
             self.client.run(_init_worker)
+        if self.cluster is not None:
+            # our own workers and nannies end when this process ends, even on SIGKILL
+            from experiments.dask_watch import ParentWatch
+
+            with contextlib.suppress(Exception):
+                self.client.run(watch_parent, os.getpid(), nanny=True)
+
+            with contextlib.suppress(Exception):
+                self.client.register_plugin(ParentWatch(os.getpid()))
         self._executor = self.client.get_executor(pure=False)
 
     def submit(self, fn, /, *args, **kwargs):
@@ -165,14 +250,31 @@ class DaskExecutor(cf.Executor):
     def map(self, fn, *iterables, timeout=None, chunksize=1):
         return self._executor.map(fn, *iterables, timeout=timeout)
 
+    def live_workers(self) -> int:
+        """Workers the scheduler knows now (0 when it cannot be asked)."""
+        try:
+            return len(self.client.scheduler_info().get("workers", {}))
+        except Exception:  # noqa: BLE001 - an unreachable scheduler has no live worker
+            return 0
+
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         with contextlib.suppress(Exception):
             self._executor.shutdown(wait=wait)
         with contextlib.suppress(Exception):
-            self.client.close()
+            self.client.close(timeout=5)
         if self.cluster is not None:
             with contextlib.suppress(Exception):
-                self.cluster.close()
+                self.cluster.close(timeout=5)
+
+    def abort(self) -> None:
+        """Cancel every future of this client and close it (and our cluster) without waiting."""
+        with contextlib.suppress(Exception):
+            self.client.cancel(list(self.client.futures.values()), force=True)
+        self.shutdown(wait=False, cancel_futures=True)
+
+
+class ExecutorUnavailable(ValueError):
+    """The executor cannot be used (a scheduler that does not answer...)."""
 
 
 def dask_available() -> bool:
@@ -213,13 +315,122 @@ def make_executor(kind: str = "process", workers: int | None = None) -> cf.Execu
 class CellError(RuntimeError):
     """A cell raised; ``spec`` is the cell, the cause is chained."""
 
-    def __init__(self, spec: Any, exc: BaseException):
-        super().__init__(f"cell {spec!r} failed: {type(exc).__name__}: {exc}")
+    def __init__(self, spec: Any, exc: BaseException, message: str | None = None):
+        super().__init__(message or f"cell {spec!r} failed: {type(exc).__name__}: {exc}")
         self.spec = spec
+
+
+class WorkerDied(CellError):
+    """A worker process died (killed, out of memory) while the run needed it."""
+
+
+class NoLiveWorkers(RuntimeError):
+    """The executor had no live worker for longer than the allowed time."""
 
 
 def _key_of(spec: Any) -> str:
     return spec.key()
+
+
+class _Harvest:
+    """The records of a run: cached ones first, then each finished cell as it arrives."""
+
+    def __init__(self, specs, keys, cache, progress, on_record):
+        self.specs, self.keys, self.cache = specs, keys, cache
+        self.progress, self.on_record = progress, on_record
+        self.results: list[dict | None] = [None] * len(specs)
+        self.todo: dict[str, list[int]] = {}
+        self.done: set[str] = set()
+
+    def load_cached(self) -> None:
+        """Fill the cached records; the others go to ``todo`` (duplicate specs run once)."""
+        n_cached = 0
+        for i, k in enumerate(self.keys):
+            rec = self.cache.get(k) if self.cache is not None else None
+            if rec is None:
+                self.todo.setdefault(k, []).append(i)
+                continue
+            self.results[i] = rec
+            n_cached += 1
+            if self.on_record is not None:
+                self.on_record(self.specs[i], rec, True)
+        if self.progress is not None and n_cached:
+            self.progress(n_cached)
+
+    def take(self, k: str, fut: cf.Future) -> None:
+        """Store the record of the finished future of key ``k`` (cache, results, callbacks)."""
+        idx = self.todo[k]
+        spec = self.specs[idx[0]]
+        try:
+            rec = fut.result()
+        except BrokenProcessPool as exc:
+            raise WorkerDied(spec, exc, (
+                f"a worker process died (killed, or out of memory?) while cell {spec!r} ran; "
+                f"the {len(self.done)} cell(s) finished by then are cached: rerun the same "
+                "command to resume")) from exc
+        except BaseException as exc:
+            raise CellError(spec, exc) from exc
+        if not isinstance(rec, dict):
+            raise CellError(spec, TypeError(f"expected a dict record, got {type(rec).__name__}"))
+        rec = normalize_record(rec)
+        if self.cache is not None:
+            self.cache.put(k, rec)
+        self.done.add(k)
+        for i in idx:
+            self.results[i] = rec
+        if self.on_record is not None:
+            self.on_record(spec, rec, False)
+        if self.progress is not None:
+            self.progress(len(idx))
+
+    def keep_finished(self, futures: dict[cf.Future, str]) -> None:
+        """After a stop: cache every cell that finished successfully meanwhile."""
+        for fut, k in futures.items():
+            if k not in self.done and fut.done() and not fut.cancelled():
+                with contextlib.suppress(BaseException):
+                    if fut.exception(timeout=0) is None:
+                        self.take(k, fut)
+
+
+def _submit_all(ex: cf.Executor, fn, harvest: _Harvest) -> dict[cf.Future, str]:
+    futures: dict[cf.Future, str] = {}
+    for k, idx in harvest.todo.items():
+        futures[ex.submit(fn, harvest.specs[idx[0]])] = k
+    return futures
+
+
+def _wait_all(futures: dict[cf.Future, str], harvest: _Harvest, ex: cf.Executor,
+              no_worker_timeout_s: float, poll_s: float) -> None:
+    """Harvest the futures as they finish; stop with :class:`NoLiveWorkers` when the executor
+    reports no live worker for ``no_worker_timeout_s``."""
+    pending = set(futures)
+    live = getattr(ex, "live_workers", None)
+    idle_since: float | None = None
+    while pending:
+        done, pending = cf.wait(pending, timeout=poll_s, return_when=cf.FIRST_COMPLETED)
+        for fut in done:
+            harvest.take(futures[fut], fut)
+        if not pending or live is None:
+            continue
+        if live() > 0:
+            idle_since = None
+        elif idle_since is None:
+            idle_since = time.monotonic()
+        elif time.monotonic() - idle_since > no_worker_timeout_s:
+            raise NoLiveWorkers(
+                f"no live worker for {no_worker_timeout_s:g} s with {len(pending)} cell(s) "
+                f"left; the {len(harvest.done)} cell(s) finished are cached: start workers (or "
+                "use --executor process) and rerun the same command to resume")
+
+
+def _stop(ex: cf.Executor, futures: dict[cf.Future, str], harvest: _Harvest) -> None:
+    """After an error or an interrupt: cancel the rest, keep the finished, end the workers."""
+    for fut in futures:
+        fut.cancel()
+    harvest.keep_finished(futures)
+    abort = getattr(ex, "abort", None)
+    if abort is not None:
+        abort()
 
 
 def run_cells(
@@ -231,6 +442,8 @@ def run_cells(
     key: Callable[[Any], str] = _key_of,
     progress: Callable[[int], None] | None = None,
     on_record: Callable[[Any, dict, bool], None] | None = None,
+    no_worker_timeout_s: float = DEFAULT_NO_WORKER_TIMEOUT_S,
+    poll_s: float = 0.5,
 ) -> list[dict]:
     """Run ``fn(spec)`` for every spec not in ``cache``; the records, in the order of ``specs``.
 
@@ -239,68 +452,25 @@ def run_cells(
     where it stopped. Every record is normalised through JSON (:func:`normalize_record`), so a
     cached record and a fresh one are identical. ``progress(n)`` is called with the number of
     newly finished cells (cached ones count at once); ``on_record(spec, record, cached)`` after
-    each. A cell that raises stops the run with :class:`CellError` (pending cells are cancelled;
-    the finished ones stay cached). ``executor=None`` runs serially in this process.
+    each. A cell that raises stops the run with :class:`CellError`, a dead process worker with
+    :class:`WorkerDied`, an executor without live workers for ``no_worker_timeout_s`` with
+    :class:`NoLiveWorkers`; on any of these and on an interrupt the pending cells are cancelled,
+    the executor's workers are ended (its ``abort()``), and the cells finished by then are cached.
+    ``executor=None`` runs serially in this process.
     """
     specs = list(specs)
-    keys = [key(s) for s in specs]
-    results: list[dict | None] = [None] * len(specs)
-    todo: dict[str, list[int]] = {}
-    n_cached = 0
-    for i, k in enumerate(keys):
-        rec = cache.get(k) if cache is not None else None
-        if rec is not None:
-            results[i] = rec
-            n_cached += 1
-            if on_record is not None:
-                on_record(specs[i], rec, True)
-        else:
-            todo.setdefault(k, []).append(i)  # duplicate specs run once
-    if progress is not None and n_cached:
-        progress(n_cached)
-
+    harvest = _Harvest(specs, [key(s) for s in specs], cache, progress, on_record)
+    harvest.load_cached()
     own = executor is None
     ex = SerialExecutor() if own else executor
     futures: dict[cf.Future, str] = {}
-    harvested: set[str] = set()
-
-    def harvest(fut: cf.Future) -> None:
-        k = futures[fut]
-        idx = todo[k]
-        try:
-            rec = fut.result()
-        except BaseException as exc:
-            raise CellError(specs[idx[0]], exc) from exc
-        if not isinstance(rec, dict):
-            raise CellError(specs[idx[0]],
-                            TypeError(f"expected a dict record, got {type(rec).__name__}"))
-        rec = normalize_record(rec)
-        if cache is not None:
-            cache.put(k, rec)
-        harvested.add(k)
-        for i in idx:
-            results[i] = rec
-        if on_record is not None:
-            on_record(specs[idx[0]], rec, False)
-        if progress is not None:
-            progress(len(idx))
-
     try:
-        for k, idx in todo.items():
-            futures[ex.submit(fn, specs[idx[0]])] = k
-        for fut in cf.as_completed(futures):
-            harvest(fut)
+        futures = _submit_all(ex, fn, harvest)
+        _wait_all(futures, harvest, ex, no_worker_timeout_s, poll_s)
     except BaseException:
-        for fut in futures:
-            fut.cancel()
-        # keep what already finished (cached), so a rerun resumes from there
-        for fut, k in futures.items():
-            if k not in harvested and fut.done() and not fut.cancelled() \
-                    and fut.exception() is None:
-                with contextlib.suppress(Exception):
-                    harvest(fut)
+        _stop(ex, futures, harvest)
         raise
     finally:
         if own:
             ex.shutdown()
-    return results  # type: ignore[return-value]
+    return harvest.results  # type: ignore[return-value]

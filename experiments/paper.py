@@ -203,8 +203,8 @@ def plot_static_errors(records, path: Path, scenario: str | None) -> Path | None
 # -------------------------------------------------------------------------------- section
 
 
-def paper_section(records: Sequence[Mapping], out_dir) -> str:
-    """Markdown for the report (the plots are written to ``out_dir``)."""
+def paper_section(records: Sequence[Mapping], out_dir, *, plots: bool = True) -> str:
+    """Markdown for the report (the plots are written to ``out_dir``; none with ``plots=False``)."""
     out_dir = Path(out_dir)
     scenario = main_scenario(records)
     lines = ["## Reproducing Li et al. 2023 (Machines 11, 520)", ""]
@@ -261,13 +261,13 @@ def paper_section(records: Sequence[Mapping], out_dir) -> str:
     for row in figures_322(records):
         lines.append(f"| {row['label']} | {_fmt(row['paper'])} | {_fmt(row['median'])} "
                      f"[{_fmt(row['q25'])}, {_fmt(row['q75'])}] (n = {row['n']}) |")
-    plots = [
+    figures = [
         plot_convergence(records, out_dir / "paper_fig4_convergence.png"),
         plot_errors_xy_circle(records, out_dir / "paper_fig6_7_errors_xy.png"),
         plot_static_errors(records, out_dir / "paper_fig10_11_static.png", scenario),
-    ]
+    ] if plots else []
     lines.append("")
-    for p in plots:
+    for p in figures:
         if p is not None:
             lines.append(f"![{p.stem}]({p.name})")
     lines.append("")

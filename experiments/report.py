@@ -1,7 +1,9 @@
 """Outputs of a comparison: ``results.csv``, ``summary.json``, ``records.json``, ``report.md``, plots.
 
-Every file is written atomically (:func:`experiments.cache.atomic_write`): a failed write leaves
-the previous file or none, never half of one. Plots use matplotlib's Agg canvas directly (no
+The files of a run are one unit (:mod:`experiments.outputs`): :func:`write_all` writes them
+into a staging directory beside ``out_dir`` with a ``manifest.json`` of their hashes and swaps it
+in at the end, so ``out_dir`` holds the previous run's complete set or this run's, never a mix;
+a failure or a kill before the swap leaves the previous set as it was. Plots use matplotlib's Agg canvas directly (no
 pyplot, no global backend change).
 
 ``summary.json`` (public schema)::
@@ -433,9 +435,10 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
 # ------------------------------------------------------------------------------ the report
 
 
-def _paper_section(records, out_dir) -> str | None:
-    """``experiments.paper.paper_section(records, out_dir)`` if that exists (a failure there is
-    reported in the section and warned about, so the rest of the report is still written)."""
+def _paper_section(records, out_dir, plots: bool = True) -> str | None:
+    """``experiments.paper.paper_section(records, out_dir, plots=plots)`` if that exists (a
+    failure there is reported in the section and warned about, so the rest of the report is
+    still written)."""
     name = f"{__package__}.paper"
     if name not in sys.modules and importlib.util.find_spec(name) is None:
         return None
@@ -443,7 +446,7 @@ def _paper_section(records, out_dir) -> str | None:
         fn: Callable | None = getattr(importlib.import_module(name), "paper_section", None)
         if fn is None:
             return None
-        return fn(list(records), Path(out_dir))
+        return fn(list(records), Path(out_dir), plots=plots)
     except Exception as exc:  # noqa: BLE001 - the rest of the report must still be written
         warnings.warn(f"report: experiments.paper.paper_section failed: {exc!r}", stacklevel=2)
         tb = "".join(traceback.format_exception_only(type(exc), exc)).strip()
@@ -485,22 +488,26 @@ def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[P
 
 def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = None,
               benchmark: Mapping | None = None, plots: bool = True, paper: bool = True) -> dict:
-    """Write results.csv, records.json, summary.json, the plots and report.md into ``out_dir``.
+    """Write results.csv, records.json, summary.json, the plots (unless ``plots=False``: then no
+    PNG at all) and report.md as one unit into ``out_dir`` (module docstring).
 
     Returns the summary. ``benchmark`` is the output of :func:`experiments.optimizer_benchmark.run_config`
-    (or its ``summary``); ``paper`` calls ``experiments.paper.paper_section(records, out_dir)``
-    if that exists.
+    (or its ``summary``); ``paper`` calls ``experiments.paper.paper_section(records, out_dir,
+    plots=plots)`` if that exists.
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from experiments.outputs import staged_output
+
     records = list(records)
     summary = build_summary(records, config=config, benchmark=benchmark)
-    write_results_csv(records, out_dir / "results.csv")
-    write_json(records, out_dir / "records.json")
-    write_json(summary, out_dir / "summary.json")
-    files = make_plots(records, out_dir, summary) if plots else []
-    paper_md = _paper_section(records, out_dir) if paper else None
-    text = report_md(records, summary, plots=files, out_dir=out_dir, benchmark=benchmark,
-                     paper_md=paper_md)
-    atomic_write(out_dir / "report.md", text)
+    with staged_output(out_dir) as stage:
+        write_results_csv(records, stage / "results.csv")
+        write_json(records, stage / "records.json")
+        write_json(summary, stage / "summary.json")
+        files = make_plots(records, stage, summary) if plots else []
+        paper_md = _paper_section(records, stage, plots) if paper else None
+        text = report_md(records, summary, plots=files, out_dir=stage, benchmark=benchmark,
+                         paper_md=paper_md)
+        text += ("\n_The files of this directory are one run's; `manifest.json` holds their "
+                 "sha256 (`experiments.outputs.verify_outputs`)._\n")
+        atomic_write(stage / "report.md", text)
     return summary

@@ -267,7 +267,7 @@ def synthetic_records(methods=("none", "issa", "issa+idw10"), seeds=(0, 1, 2, 3)
 @pytest.fixture
 def fake_paper(monkeypatch):
     mod = types.ModuleType("experiments.paper")
-    mod.paper_section = lambda records, out_dir: f"## Paper reproduction\n\n{len(records)} cells\n"
+    mod.paper_section = lambda records, out_dir, plots=True: f"## Paper reproduction\n\n{len(records)} cells\n"
     monkeypatch.setitem(sys.modules, "experiments.paper", mod)
     monkeypatch.setattr(experiments, "paper", mod, raising=False)
 
