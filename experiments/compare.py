@@ -5,7 +5,10 @@ Each cell (one method on one scenario, seed and trajectory) is pure and runs on 
 cached under ``<out>/.cache/`` so an interrupted run resumes where it stopped. The optimiser
 benchmark (:mod:`experiments.optimizer_benchmark`, centred and shifted test functions) runs alongside as a
 few more cached tasks. Outputs in ``--out`` (default ``results/``): ``results.csv`` (one row per
-cell), ``summary.json``, ``records.json`` (with the arrays), ``report.md`` and PNG plots.
+cell), ``summary.json``, ``records.json`` (with the arrays), ``report.md``, PNG plots (none with
+``--no-plots``) and ``manifest.json``. The outputs are one unit (:mod:`experiments.outputs`): the
+run holds a lock on ``--out`` (a second run into it is refused) and swaps the complete new set in
+at the end.
 """
 
 from __future__ import annotations
@@ -20,16 +23,21 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from cdpm_env.values import cli_type
 from experiments import methods as _methods
 from experiments.cache import CellCache, hash_key, source_hash
 from experiments.executor import (
+    DEFAULT_NO_WORKER_TIMEOUT_S,
     EXECUTOR_KINDS,
     CellError,
     DaskMissingError,
+    ExecutorUnavailable,
+    NoLiveWorkers,
     default_workers,
     make_executor,
     run_cells,
 )
+from experiments.outputs import OutputDirError, OutputLock, OutputLocked, check_out_dir
 
 DEFAULT_SCENARIO = _methods.DEFAULT_SCENARIO
 DEFAULT_OUT = "results"
@@ -96,21 +104,33 @@ def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequenc
                                   quick=quick))
 
 
+def _seed(text: str, part: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise ValueError(f"seeds: {part!r} is not an integer or a range A-B") from None
+    if v < 0:
+        raise ValueError(f"seeds: {v} is negative; seeds are integers >= 0")
+    return v
+
+
 def parse_seeds(text: str) -> list[int]:
-    """``"1,2,3"`` or ranges ``"0-9"`` (inclusive), or a mix: ``"0-4,7"``."""
+    """``"1,2,3"`` or ranges ``"0-9"`` (inclusive), or a mix: ``"0-4,7"``; seeds are >= 0."""
     out: list[int] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
-        if "-" in part[1:]:
-            lo, hi = part.split("-", 1) if not part.startswith("-") else (part, "")
-            a, b = int(lo), int(hi)
+        if part.startswith("-"):
+            raise ValueError(f"seeds: {part} is negative; seeds are integers >= 0")
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            a, b = _seed(lo.strip(), part), _seed(hi.strip(), part)
             if b < a:
                 raise ValueError(f"seeds: empty range {part!r}")
             out.extend(range(a, b + 1))
         else:
-            out.append(int(part))
+            out.append(_seed(part, part))
     if not out:
         raise ValueError("seeds: none given")
     return list(dict.fromkeys(out))
@@ -123,12 +143,19 @@ def _split(values: Sequence[str] | None) -> list[str]:
 
 
 def resolve_scenario(s: str) -> str:
-    """A TOML path becomes absolute (workers may run elsewhere); a name stays a name."""
+    """A TOML path becomes absolute (workers may run elsewhere); a name stays a name. Either is
+    loaded once here, so a bad scenario is reported before any cell runs."""
+    from cdpm_env.sim.scenario import load_scenario
+
     p = Path(s)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
             raise ValueError(f"scenario: no such file {s!r}")
-        return str(p.resolve())
+        s = str(p.resolve())
+    try:
+        load_scenario(s)
+    except ValueError as exc:
+        raise ValueError(f"scenario: {exc}") from None
     return s
 
 
@@ -172,8 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"output directory (default {DEFAULT_OUT}/)")
     ap.add_argument("--executor", default="process", metavar="KIND",
                     help=f"one of {', '.join(EXECUTOR_KINDS)} (default process)")
-    ap.add_argument("--workers", type=int, default=None, metavar="N",
+    ap.add_argument("--workers", type=cli_type(integer=True, ge=1), default=None, metavar="N",
                     help="worker processes (default: the CPUs available)")
+    ap.add_argument("--no-worker-timeout-s", type=cli_type(gt=0), metavar="S",
+                    default=DEFAULT_NO_WORKER_TIMEOUT_S,
+                    help=f"stop a Dask run that has had no live worker for S seconds (default "
+                         f"{DEFAULT_NO_WORKER_TIMEOUT_S:g}); the finished cells stay cached")
     ap.add_argument("--no-cache", action="store_true",
                     help="recompute every cell and write no cache")
     ap.add_argument("--cache-dir", metavar="DIR", help="cell cache (default DIR/.cache)")
@@ -208,18 +239,29 @@ def resolve_config(args: argparse.Namespace) -> dict:
     return {"quick": quick, "methods": methods, "scenarios": list(dict.fromkeys(scenarios)),
             "seeds": seeds, "trajectories": list(dict.fromkeys(trajectories)),
             "executor": args.executor, "workers": args.workers,
-            "benchmark": not args.no_benchmark}
+            "benchmark": not args.no_benchmark,
+            "no_worker_timeout_s": float(getattr(args, "no_worker_timeout_s",
+                                                 DEFAULT_NO_WORKER_TIMEOUT_S))}
 
 
 def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
         progress: bool = True, plots: bool = True) -> dict:
-    """Run the configuration and write the outputs; returns the summary."""
+    """Run the configuration and write the outputs; returns the summary.
+
+    Holds the lock of ``out_dir`` for the whole run (:class:`experiments.outputs.OutputLock`;
+    :class:`~experiments.outputs.OutputLocked` if another run holds it)."""
+    with OutputLock(out_dir):
+        return _run_locked(config, Path(out_dir), cache_dir=cache_dir, use_cache=use_cache,
+                           progress=progress, plots=plots)
+
+
+def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, progress: bool,
+                plots: bool) -> dict:
     from experiments.report import write_all
 
     # the task function and class by their importable name, not as __main__.* (python -m):
     # workers (spawned processes, remote Dask workers) import them from experiments.compare
     this = importlib.import_module("experiments.compare")
-    out_dir = Path(out_dir)
     t0 = time.perf_counter()
     specs = build_cells(config["methods"], config["scenarios"], config["seeds"],
                         config["trajectories"], config["quick"])
@@ -238,16 +280,20 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
 
         bar = tqdm(total=n_todo, desc="cells", unit="cell", dynamic_ncols=True)
     ex = None
+    ok = False
     try:
         ex = make_executor(config["executor"], workers) if n_todo else None
-        results = run_cells(list(specs) + list(tasks), this.run_task, ex, cache,
-                            progress=bar.update if bar is not None else None,
-                            on_record=on_record)
+        results = run_cells(
+            list(specs) + list(tasks), this.run_task, ex, cache,
+            progress=bar.update if bar is not None else None, on_record=on_record,
+            no_worker_timeout_s=config.get("no_worker_timeout_s", DEFAULT_NO_WORKER_TIMEOUT_S))
+        ok = True
     finally:
         if bar is not None:
             bar.close()
         if ex is not None:
-            ex.shutdown(wait=True, cancel_futures=True)
+            # after a stop run_cells has aborted the workers already: do not wait for them
+            ex.shutdown(wait=ok, cancel_futures=True)
     records = results[: len(specs)]
     bench = merge_benchmark(tasks, results[len(specs):]) if tasks else None
     cfg = dict(config, workers=workers, n_cells=len(specs), n_tasks=n_todo,
@@ -259,17 +305,17 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
 def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    if args.workers is not None and args.workers < 1:
-        ap.error("--workers: expected >= 1")
     try:
         config = resolve_config(args)
+        out = check_out_dir(args.out)
     except ValueError as exc:
         ap.error(str(exc))
     out = Path(args.out)
+    cache = args.cache_dir or out / ".cache"
     try:
         summary = run(config, out, cache_dir=args.cache_dir, use_cache=not args.no_cache,
                       progress=not args.no_progress, plots=not args.no_plots)
-    except DaskMissingError as exc:
+    except (DaskMissingError, ExecutorUnavailable, OutputLocked, OutputDirError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:
@@ -278,14 +324,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise
     except KeyboardInterrupt:
         print(f"\ninterrupted: the finished cells are cached; rerun the same command to resume "
-              f"(cache: {args.cache_dir or out / '.cache'})", file=sys.stderr)
+              f"(cache: {cache})", file=sys.stderr)
         return 130
-    except CellError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (CellError, NoLiveWorkers) as exc:
+        print(f"error: {exc} (cache: {cache})", file=sys.stderr)
         return 1
     from experiments.report import _fmt
 
-    lines = [f"wrote {out}/: results.csv, summary.json, report.md, plots"]
+    n_png = len(list(out.glob("*.png")))
+    plots = "no plots (--no-plots)" if args.no_plots else f"{n_png} PNG plots"
+    lines = [f"wrote {out}/: results.csv, summary.json, records.json, report.md, "
+             + f"manifest.json, {plots}"]
     for m, s in summary["methods"].items():
         a = s["atp_mm"]
         red = s.get("reduction_pct")

@@ -27,6 +27,7 @@ import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Self
 
 MANIFEST = "manifest.json"
 #: Outputs of a run written before manifests existed (recognised as outputs when swapping).
@@ -64,7 +65,7 @@ class OutputLock:
         self.path = self.out_dir.parent / f".{self.out_dir.name}.lock"
         self._fh = None
 
-    def acquire(self) -> OutputLock:
+    def acquire(self) -> Self:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(self.path, "a+")  # noqa: SIM115 - held open while locked
         try:
@@ -92,7 +93,7 @@ class OutputLock:
             self._fh.close()  # closing releases the flock
             self._fh = None
 
-    def __enter__(self) -> OutputLock:
+    def __enter__(self) -> Self:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:
@@ -184,12 +185,18 @@ def publish(staging: Path, out_dir: Path) -> None:
         os.rename(out_dir, old)
         os.rename(staging, out_dir)
         staging = old
-    # `staging` now holds the previous set: carry over what was not its output, drop the rest
-    owned = _owned_outputs(staging)
-    for p in list(staging.iterdir()):
-        if p.name not in owned and not (out_dir / p.name).exists():
-            os.rename(p, out_dir / p.name)
-    shutil.rmtree(staging, ignore_errors=True)
+    retire(staging, out_dir)
+
+
+def retire(old: Path, out_dir: Path) -> None:
+    """Remove ``old`` (a previous set, or a staging directory a killed run left), moving what
+    is not its output (the cell cache, a user's files) into ``out_dir`` first."""
+    if out_dir.is_dir():
+        owned = _owned_outputs(old)
+        for p in list(old.iterdir()):
+            if p.name not in owned and not (out_dir / p.name).exists():
+                os.rename(p, out_dir / p.name)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -199,7 +206,7 @@ def staged_output(out_dir: str | os.PathLike) -> Iterator[Path]:
     out = check_out_dir(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     for stale in out.parent.glob(f".{out.name}.new-*"):  # left by a killed run
-        shutil.rmtree(stale, ignore_errors=True)
+        retire(stale, out)
     staging = out.parent / f".{out.name}.new-{os.getpid()}"
     staging.mkdir()
     try:
@@ -218,6 +225,7 @@ __all__ = [
     "check_out_dir",
     "exchange",
     "publish",
+    "retire",
     "staged_output",
     "verify_outputs",
     "write_manifest",
