@@ -1,7 +1,8 @@
 """``python -m cdpm_env.calibrate rig.toml measured.csv --out identified.toml``
 
-Identify the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`) of a real
-(or simulated) rig from measured positions. ``rig.toml`` describes the nominal mechanism,
+Identify the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`;
+logs of more than 20,000 rows: :func:`cdpm_env.identify.streaming.identify`, linear in the rows,
+with a progress bar) of a real (or simulated) rig from measured positions. ``rig.toml`` describes the nominal mechanism,
 ``measured.csv`` the commands in execution order (from the home pose, as after a reset) and the
 measured positions (formats: :mod:`cdpm_env.cli.rigfiles`, ``docs/beyond_paper.md``). The output TOML
 holds ``[mechanism]`` as given, ``[identified]``, ``[uncertainty]`` (standard deviations) and
@@ -31,7 +32,8 @@ from cdpm_env.cli.rigfiles import (
     read_rig_toml,
     run_cli,
 )
-from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap, identify_elastostatic
+from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap
+from cdpm_env.identify.streaming import identify
 from cdpm_env.identify.selfcheck import SelfCheck, check_elastostatic
 from cdpm_env.values import cli_type
 
@@ -103,9 +105,9 @@ def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEF
     k = ParameterMap.build(rig.mechanism.m, fit).G.shape[1]
     data = read_measured_csv(measured_csv, rig.mechanism, min_rows=(k + 1) // 2)
     try:
-        ident = identify_elastostatic(
+        ident = identify(
             rig.mechanism, data.commands_mm, data.measured_mm, fit=fit,
-            noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm,
+            noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm, progress=progress,
         )
     except np.linalg.LinAlgError as exc:
         raise RigIOError(f"{measured_csv}: the identification failed ({exc}): the data do not "
