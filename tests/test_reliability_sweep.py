@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ from experiments.outputs import OutputLock, OutputLocked, verify_outputs
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
 sys.path.insert(0, str(TESTS))
-from reliability_cells import SleepSpec, expected, sleep_cell  # noqa: E402
+from reliability_cells import SleepSpec, expected, sleep_cell
 
 
 def _alive(pid: int) -> bool:
@@ -139,7 +138,7 @@ def test_sigkill_of_the_sweep_leaves_no_worker(tmp_path):
 
 
 def test_one_ctrl_c_stops_the_process_sweep_within_seconds_and_keeps_finished(tmp_path):
-    p, pids, cache = _start_sweep(tmp_path, "process")
+    p, _, cache = _start_sweep(tmp_path, "process")
     children = _children(p.pid)
     t0 = time.monotonic()
     p.send_signal(signal.SIGINT)

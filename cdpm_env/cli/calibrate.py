@@ -33,8 +33,8 @@ from cdpm_env.cli.rigfiles import (
     run_cli,
 )
 from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap
-from cdpm_env.identify.streaming import identify
 from cdpm_env.identify.selfcheck import SelfCheck, check_elastostatic
+from cdpm_env.identify.streaming import identify
 from cdpm_env.values import cli_type
 
 DEFAULT_NOISE_SIGMA_MM = 0.16
