@@ -30,6 +30,11 @@ def atomic_open(
     path = Path(path)
     if make_dirs:
         path.parent.mkdir(parents=True, exist_ok=True)
+    elif not path.parent.is_dir():
+        what = "is not a directory" if path.parent.exists() else "does not exist"
+        raise FileNotFoundError(f"cannot write {path}: the directory {path.parent} {what}")
+    if path.is_dir():
+        raise IsADirectoryError(f"cannot write {path}: it is a directory")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         if mode == "w":

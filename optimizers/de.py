@@ -30,11 +30,16 @@ class DifferentialEvolution(Optimizer):
         S = max(5, int(popsize) * d)
         maxiter = max(0, math.ceil(objective.budget / S) - 1)
         generations = 0
+        raised: list[BaseException] = []
 
         def f(xt):
             nonlocal generations
             X = np.atleast_2d(np.asarray(xt).T)
-            values = objective(X)
+            try:
+                values = objective(X)
+            except BaseException as exc:  # scipy replaces it by its own message: keep ours
+                raised.append(exc)
+                raise
             generations += 1
             if values.shape[0] < X.shape[0]:
                 raise BudgetExhausted
@@ -49,3 +54,10 @@ class DifferentialEvolution(Optimizer):
             return int(res.nit), str(res.message)
         except BudgetExhausted:
             return max(0, generations - 1), "budget exhausted"
+        except Exception:
+            # the objective's own error (NaN, shape...), not scipy's "map-like callable" text
+            if raised and not isinstance(raised[0], BudgetExhausted):
+                raise raised[0] from None
+            if raised:
+                return max(0, generations - 1), "budget exhausted"
+            raise

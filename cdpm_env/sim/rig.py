@@ -35,6 +35,7 @@ from cdpm_env.model import statics
 from cdpm_env.model.friction import PlayState, play_operator
 from cdpm_env.model.kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
 from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario
+from cdpm_env.values import number
 
 FIDELITIES = ("kinematic", "quasi_static", "dynamic")
 DYNAMIC_MODES = ("settle", "run")
@@ -73,7 +74,7 @@ def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.
     ss = (
         truth_seed
         if isinstance(truth_seed, np.random.SeedSequence)
-        else np.random.SeedSequence(int(truth_seed))
+        else np.random.SeedSequence(number(truth_seed, "truth_seed", integer=True, ge=0))
     )
     # spawn from a copy so that the caller's SeedSequence is not advanced
     ss = np.random.SeedSequence(ss.entropy, spawn_key=ss.spawn_key, pool_size=ss.pool_size)
@@ -124,10 +125,10 @@ class Rig:
         self.scenario: Scenario = load_scenario(scenario)
         self.fidelity = fidelity
         self.on_fault = on_fault
-        self.control_period_s = float(control_period_s)
+        self.control_period_s = number(control_period_s, "control_period_s", gt=0.0)
         self.dynamic_mode = dynamic_mode
-        self.settle_max_s = float(settle_max_s)
-        self.settle_tol_mm = float(settle_tol_mm)
+        self.settle_max_s = number(settle_max_s, "settle_max_s", gt=0.0)
+        self.settle_tol_mm = number(settle_tol_mm, "settle_tol_mm", gt=0.0)
         truth_ss, noise_ss = _seed_sequences(truth_seed)
         self.truth_seed = truth_seed
         self.truth: RigTruth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
