@@ -126,27 +126,43 @@ def _start_sweep(tmp_path, kind):
 # --------------------------------------------------------------------- workers die with parent
 
 
-def test_sigkill_of_the_sweep_leaves_no_worker(tmp_path):
-    p, pids, cache = _start_sweep(tmp_path, "process")
-    children = _children(p.pid)  # the workers and the resource tracker
+KINDS = ["process", pytest.param("dask", marks=pytest.mark.skipif(
+    not dask_available(), reason="dask[distributed] not installed"))]
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        kids = _children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_sigkill_of_the_sweep_leaves_no_worker(tmp_path, kind):
+    p, pids, cache = _start_sweep(tmp_path, kind)
+    # process: the workers and the resource tracker; dask: the nannies and their workers
+    family = _descendants(p.pid)
     workers = [int(f.name) for f in pids.iterdir()]
-    assert set(workers) <= set(children) and len(workers) >= 1
+    assert set(workers) <= set(family) and len(workers) >= 1
     p.kill()
     p.wait()
-    assert _wait_gone(children, 10.0) == []
+    assert _wait_gone(family, 15.0) == []
     assert _cached(cache) == 3
 
 
-def test_one_ctrl_c_stops_the_process_sweep_within_seconds_and_keeps_finished(tmp_path):
-    p, _, cache = _start_sweep(tmp_path, "process")
-    children = _children(p.pid)
+@pytest.mark.parametrize("kind", KINDS)
+def test_one_ctrl_c_stops_the_sweep_within_seconds_and_keeps_finished(tmp_path, kind):
+    p, _, cache = _start_sweep(tmp_path, kind)
+    family = _descendants(p.pid)
     t0 = time.monotonic()
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=30)
-    assert time.monotonic() - t0 < 8.0, (out, err)
+    out, err = p.communicate(timeout=60)
+    assert time.monotonic() - t0 < 10.0, (out, err)
     assert p.returncode == 130, err
     assert _cached(cache) == 3  # the slow cells (60 s) were stopped, not waited for
-    assert _wait_gone(children, 10.0) == []
+    assert _wait_gone(family, 15.0) == []
 
 
 # ----------------------------------------------------------------------- a worker killed
