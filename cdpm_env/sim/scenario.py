@@ -38,7 +38,6 @@ order (all draws are made even when a sigma is 0, so changing one sigma never sh
 
 from __future__ import annotations
 
-import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -47,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from cdpm_env.model.friction import half_width_mm
 from cdpm_env.model.mechanism import Mechanism, check_table_keys, weight_of
@@ -69,24 +69,22 @@ EA_REL_SIGMA_MAX = 0.25
 TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03}
 
 
+def _plain(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
 def toml_value(v: Any) -> str:
-    """A TOML value: strings quoted, bools, ints, arrays (lists, tuples, numpy arrays) and floats
-    written with ``repr`` (shortest round-trip; nan and +-inf as TOML spells them)."""
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (bool, np.bool_)):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (list, tuple, np.ndarray)):
-        items = v.tolist() if isinstance(v, np.ndarray) else v
-        return "[" + ", ".join(toml_value(x) for x in items) + "]"
-    f = float(v)
-    if math.isnan(f):
-        return "nan"
-    if math.isinf(f):
-        return "inf" if f > 0 else "-inf"
-    return repr(f)
+    """A TOML value as ``tomli-w`` writes it (strings quoted, floats shortest round-trip, nan and
+    +-inf as TOML spells them; lists, tuples and numpy arrays as arrays)."""
+    return tomli_w.dumps({"v": _plain(v)})[len("v = "):].rstrip("\n")
 
 
 def _number(where: str, key: str, value: Any) -> float:
@@ -209,14 +207,7 @@ class Scenario:
 
     def to_toml(self) -> str:
         """TOML text of the scenario (``load_scenario`` reads it back)."""
-        d = self.to_mapping()
-        lines = [f"name = {toml_value(d['name'])}"]
-        if "description" in d:
-            lines.append(f"description = {toml_value(d['description'])}")
-        for table in ("mechanism", "truth", "sensor"):
-            lines.append(f"\n[{table}]")
-            lines += [f"{k} = {toml_value(v)}" for k, v in d[table].items()]
-        return "\n".join(lines) + "\n"
+        return tomli_w.dumps(_plain(self.to_mapping()))
 
     def with_changes(self, *, name: str | None = None, **tables: Mapping[str, Any]) -> Scenario:
         """A copy with some keys replaced, e.g. ``s.with_changes(truth={"friction_N": 1.0})``.
