@@ -19,6 +19,7 @@ class ParentWatch(WorkerPlugin):
         self.pid = int(pid)
 
     def setup(self, worker) -> None:
-        from experiments.executor import watch_parent
+        from experiments.executor import ignore_sigint, watch_parent
 
         watch_parent(self.pid)
+        ignore_sigint()

@@ -128,6 +128,12 @@ def watch_parent(pid: int | None = None, poll_s: float = PARENT_POLL_S) -> None:
     threading.Thread(target=watch, name="watch-parent", daemon=True).start()
 
 
+def ignore_sigint() -> None:
+    """Leave Ctrl-C to the parent (a terminal sends it to the whole process group)."""
+    with contextlib.suppress(ValueError, OSError):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _init_process_worker() -> None:
     """Pool worker initialiser: as :func:`_init_worker`, Ctrl-C is left to the parent, and the
     worker ends itself when the parent dies (:func:`watch_parent`).
@@ -239,6 +245,9 @@ class DaskExecutor(cf.Executor):
 
             with contextlib.suppress(Exception):
                 self.client.run(watch_parent, os.getpid(), nanny=True)
+            with contextlib.suppress(Exception):
+                self.client.run(ignore_sigint, nanny=True)
+                self.client.run(ignore_sigint)
 
             with contextlib.suppress(Exception):
                 self.client.register_plugin(ParentWatch(os.getpid()))
@@ -268,6 +277,10 @@ class DaskExecutor(cf.Executor):
 
     def abort(self) -> None:
         """Cancel every future of this client and close it (and our cluster) without waiting."""
+        import logging
+
+        # closing a cluster whose workers are busy is what we want here, not news
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)
         with contextlib.suppress(Exception):
             self.client.cancel(list(self.client.futures.values()), force=True)
         self.shutdown(wait=False, cancel_futures=True)

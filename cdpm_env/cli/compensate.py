@@ -90,13 +90,20 @@ def compensate_files(identified_toml, trajectory_csv, out, *, min_tension_N=DEFA
     try:
         commands = compensated_commands(model, table.values, tension_reference=tension_reference,
                                         min_tension_N=min_tension_N)
+    except np.linalg.LinAlgError as exc:
+        raise RigIOError(f"{identified_toml}: the identified model is degenerate ({exc}); "
+                         "nothing written") from None
     except ValueError as exc:
         msg = str(exc)
         if msg.startswith("targets_mm row "):
             r = int(msg.split()[2].rstrip(":"))
             msg = f"{table.where(r)}{msg[msg.index(':'):]}"
         raise RigIOError(f"{trajectory_csv}: {msg}") from None
-    check_commands(trajectory_csv, table, model, commands)
+    try:
+        check_commands(trajectory_csv, table, model, commands)
+    except np.linalg.LinAlgError as exc:
+        raise RigIOError(f"{identified_toml}: the identified model is degenerate ({exc}); "
+                         "nothing written") from None
     write_commands_csv(out, table.values, commands)
     return commands
 
