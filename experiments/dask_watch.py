@@ -2,7 +2,7 @@
 
 Lives apart from :mod:`experiments.executor` because it imports ``distributed`` (an optional
 extra) at import time; :class:`experiments.executor.DaskExecutor` registers it, so a worker that
-its nanny restarts watches the parent too (:func:`experiments.executor.watch_parent`).
+its nanny restarts watches the parent too (:func:`experiments.lifeline.watch_parent`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ class ParentWatch(WorkerPlugin):
         self.pid = int(pid)
 
     def setup(self, worker) -> None:
-        from experiments.executor import ignore_sigint, watch_parent
+        from experiments.lifeline import ignore_sigint, watch_parent
 
         watch_parent(self.pid)
         ignore_sigint()

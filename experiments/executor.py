@@ -34,13 +34,13 @@ import multiprocessing
 import os
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from experiments.cache import CellCache, normalize_record
+from experiments.lifeline import ignore_sigint, watch_parent
 
 #: Environment variables that make numpy's BLAS, OpenMP and torch single-threaded.
 SINGLE_THREAD_ENV = {
@@ -60,8 +60,6 @@ DASK_MISSING = (
 )
 
 
-#: How often a worker checks that its parent is alive, s.
-PARENT_POLL_S = 0.5
 #: A Dask run with no live worker for this long stops (``--no-worker-timeout-s``), s.
 DEFAULT_NO_WORKER_TIMEOUT_S = 60.0
 #: How long a connection to a Dask scheduler may take, s.
@@ -101,37 +99,6 @@ def _init_worker() -> None:
     if torch is not None:  # pragma: no cover - only if torch was imported before us
         with contextlib.suppress(Exception):
             torch.set_num_threads(1)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # pragma: no cover - a pid reused by another user's process
-        return False
-    return True
-
-
-def watch_parent(pid: int | None = None, poll_s: float = PARENT_POLL_S) -> None:
-    """Start a daemon thread that ends this process when process ``pid`` (default: the parent)
-    is gone: the parent pid changes (re-parenting) or ``pid`` no longer exists."""
-    ppid = os.getppid()
-    target = ppid if pid is None else int(pid)
-
-    def watch() -> None:
-        while True:
-            time.sleep(poll_s)
-            if os.getppid() != ppid or not _pid_alive(target):
-                os._exit(70)
-
-    threading.Thread(target=watch, name="watch-parent", daemon=True).start()
-
-
-def ignore_sigint() -> None:
-    """Leave Ctrl-C to the parent (a terminal sends it to the whole process group)."""
-    with contextlib.suppress(ValueError, OSError):
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _init_process_worker() -> None:
