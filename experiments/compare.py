@@ -323,8 +323,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(str(exc))
         raise
     except KeyboardInterrupt:
-        print(f"\ninterrupted: the finished cells are cached; rerun the same command to resume "
-              f"(cache: {cache})", file=sys.stderr)
+        if args.no_cache:
+            print("\ninterrupted (--no-cache: no cell was kept); nothing written",
+                  file=sys.stderr)
+        else:
+            print(f"\ninterrupted: the finished cells are cached; rerun the same command to "
+                  f"resume (cache: {cache}); nothing written to {out}", file=sys.stderr)
         return 130
     except (CellError, NoLiveWorkers) as exc:
         print(f"error: {exc} (cache: {cache})", file=sys.stderr)
