@@ -6,8 +6,9 @@ Workload: the li2023 scenario's simulated rig (truth seed ``--seed``), ``--rows`
 points uniform in the central +-300 x +-400 mm of the frame (nominal commands, executed in this
 order from home, each measured with the camera noise), written as ``measured.csv`` by
 :func:`cdpm_env.cli.rigfiles.write_measured_csv`. The calibration runs in a fresh subprocess
-(``python -m cdpm_env.calibrate``), timed by the wall clock; its peak resident memory is the
-child's ``ru_maxrss`` (``resource.getrusage(RUSAGE_CHILDREN)``). Issue #11's goal: 200,000 rows
+(``python -m cdpm_env.calibrate``), timed by the wall clock and by its CPU time (user + system,
+``resource.getrusage(RUSAGE_CHILDREN)``: on a shared machine the wall clock includes the waits
+for a core); its peak resident memory is the child's ``ru_maxrss``. Issue #11's goal: 200,000 rows
 in <= 20 s and <= 300 MB.
 """
 
@@ -53,8 +54,10 @@ def run(rows: int = 200_000, seed: int = 0, directory: str | None = None) -> dic
     p = subprocess.run(cmd, capture_output=True, text=True, check=False,
                        env={**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
     wall = time.perf_counter() - t0
-    rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    rss_mb = usage.ru_maxrss / 1024
     return {"rows": rows, "seed": seed, "wall_s": wall, "peak_rss_mb": rss_mb,
+            "cpu_s": usage.ru_utime + usage.ru_stime,
             "returncode": p.returncode, "stdout": p.stdout.strip(), "stderr": p.stderr.strip()}
 
 
@@ -66,7 +69,8 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     r = run(args.rows, args.seed, args.dir)
     print(f"calibrate on {r['rows']} rows (li2023, truth seed {r['seed']}): "
-          f"{r['wall_s']:.2f} s wall, peak RSS {r['peak_rss_mb']:.0f} MB, exit {r['returncode']}")
+          f"{r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU, peak RSS {r['peak_rss_mb']:.0f} MB, "
+          f"exit {r['returncode']}")
     print(r["stdout"] or r["stderr"])
 
 

@@ -1,7 +1,7 @@
 """``python -m cdpm_env.calibrate rig.toml measured.csv --out identified.toml``
 
 Identify the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`;
-logs of more than 20,000 rows: :func:`cdpm_env.identify.streaming.identify`, linear in the rows,
+logs of more than 5,000 rows: :func:`cdpm_env.identify.streaming.identify`, linear in the rows,
 with a progress bar) of a real (or simulated) rig from measured positions. ``rig.toml`` describes the nominal mechanism,
 ``measured.csv`` the commands in execution order (from the home pose, as after a reset) and the
 measured positions (formats: :mod:`cdpm_env.cli.rigfiles`, ``docs/beyond_paper.md``). The output TOML

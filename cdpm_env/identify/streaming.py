@@ -42,8 +42,9 @@ from cdpm_env.identify.elastostatic import (
 )
 from cdpm_env.model.mechanism import Mechanism
 
-#: Up to this many rows, :func:`identify` is ``identify_elastostatic`` itself.
-DIRECT_MAX_ROWS = 20_000
+#: Up to this many rows, :func:`identify` is ``identify_elastostatic`` itself (above it the
+#: two stages are cheaper: 20,000 rows take 20 s of CPU directly, 200,000 take 16 s in two).
+DIRECT_MAX_ROWS = 5_000
 #: Rows of the basin stage (the log's first rows).
 PREFIX_ROWS = 5_000
 #: Rows per chunk of the refinement's sums.
@@ -152,7 +153,8 @@ def _refine(mechanism, c, y, first, prior, fit, sigma, pulley_radius_mm, max_ite
         return S, A, g
 
     def total(xi, data):
-        """Cost, Gram matrix and gradient in internal coordinates, prior rows included."""
+        """Cost, Gram matrix, gradient in internal coordinates (prior rows included), and the
+        data sums themselves."""
         S, A, g = data
         x, d = nat(xi), dnat(xi)
         Ai = A * d[:, None] * d[None, :]
@@ -162,52 +164,19 @@ def _refine(mechanism, c, y, first, prior, fit, sigma, pulley_radius_mm, max_ite
             S = S + float(rp @ rp)
             Ai = Ai + np.diag((d / x_sigma) ** 2)
             gi = gi + d / x_sigma * rp
-        return 0.5 * S, Ai, gi
+        return 0.5 * S, Ai, gi, data
 
     x = np.asarray(first.x, dtype=np.float64)
-    xi = np.where(ea, np.log(ea_nom / np.where(ea, np.maximum(x, 1e-9), 1.0)), x)
-    data = sums(nat(xi))
-    cost, A, g = total(xi, data)
-    mu, converged, n_pass = 1e-6, False, 1
-    for _ in range(max_iter):
-        dA = np.maximum(np.diag(A), 1e-300)
-        try:
-            step = np.linalg.solve(A + mu * np.diag(dA), -g)
-        except np.linalg.LinAlgError:
-            mu *= 10.0
-            continue
-        trial = xi + step
-        tdata = sums(nat(trial))
-        n_pass += 1
-        tcost, tA, tg = total(trial, tdata)
-        if np.isfinite(tcost) and tcost <= cost:
-            gain = cost - tcost
-            xi, data, cost, A, g = trial, tdata, tcost, tA, tg
-            mu = max(mu / 3.0, 1e-9)
-            if gain <= GAIN_TOL:
-                converged = True
-                break
-        elif np.isfinite(tcost) and tcost - cost <= GAIN_TOL:
-            # the step changes the cost by less than the tolerance either way: at the optimum
-            # (to within it; the play operator makes the cost piecewise smooth in b)
-            converged = True
-            break
-        else:
-            mu *= 4.0
-            if mu > 1e12:
-                converged = bool(np.all(np.abs(step) <= 1e-12 * (1 + np.abs(xi))))
-                break
+    xi0 = np.where(ea, np.log(ea_nom / np.where(ea, np.maximum(x, 1e-9), 1.0)), x)
+    xi, data, converged, n_pass = levenberg_marquardt(
+        lambda xi: total(xi, sums(nat(xi))), xi0, max_iter)
     x = nat(xi)
     model = mean_model.with_theta(base + G @ x)
     S_data, A_data, _ = data
     JtJ = A_data + (np.diag(1.0 / x_sigma**2) if use_prior else 0.0)
     cov = np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True)
     x_std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    gram = A_data * x_sigma[:, None] * x_sigma[None, :]
-    w, V = np.linalg.eigh(gram)
-    order = np.argsort(w)[::-1]
-    sv = np.sqrt(np.maximum(w[order], 0.0))
-    Vt = V[:, order].T
+    sv, Vt = _singular_values(A_data * x_sigma[:, None] * x_sigma[None, :])
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     weak = tuple(f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
                  for j in range(k) if sv[j] < weak_threshold)
@@ -227,4 +196,46 @@ def _refine(mechanism, c, y, first, prior, fit, sigma, pulley_radius_mm, max_ite
     )
 
 
-__all__ = ["CHUNK_ROWS", "DIRECT_MAX_ROWS", "PREFIX_ROWS", "identify"]
+def levenberg_marquardt(evaluate, xi, max_iter: int):
+    """Minimise a cost from ``evaluate(xi) -> (cost, J^T J, J^T r, extra)``: steps
+    ``(A + mu diag(A)) d = -g`` (Marquardt 1963; Moré 1978's diagonal scaling), mu / 3 after an
+    accepted step, x 4 after a rejected one; converged when a step changes the cost by less than
+    :data:`GAIN_TOL` (either way: the play operator makes the cost only piecewise smooth).
+    Returns ``(xi, extra at xi, converged, evaluations)``."""
+    cost, A, g, extra = evaluate(xi)
+    mu, n = 1e-6, 1
+    for _ in range(max_iter):
+        try:
+            step = np.linalg.solve(A + mu * np.diag(np.maximum(np.diag(A), 1e-300)), -g)
+        except np.linalg.LinAlgError:
+            mu *= 10.0
+            continue
+        tcost, tA, tg, textra = evaluate(xi + step)
+        n += 1
+        if not np.isfinite(tcost):
+            mu *= 4.0
+            continue
+        if abs(cost - tcost) <= GAIN_TOL:
+            if tcost <= cost:
+                xi, extra = xi + step, textra
+            return xi, extra, True, n
+        if tcost < cost:
+            xi, cost, A, g, extra = xi + step, tcost, tA, tg, textra
+            mu = max(mu / 3.0, 1e-9)
+        else:
+            mu *= 4.0
+            if mu > 1e12:
+                break
+    return xi, extra, False, n
+
+
+def _singular_values(gram: np.ndarray):
+    """Singular values (descending) and right singular vectors (rows) of a matrix from its Gram
+    matrix ``M^T M``."""
+    w, V = np.linalg.eigh(gram)
+    order = np.argsort(w)[::-1]
+    return np.sqrt(np.maximum(w[order], 0.0)), V[:, order].T
+
+
+__all__ = ["CHUNK_ROWS", "DIRECT_MAX_ROWS", "GAIN_TOL", "PREFIX_ROWS", "identify",
+           "levenberg_marquardt"]
