@@ -322,6 +322,44 @@ def _convert(path, header, idx, cells: list, lines: list, first_row: int) -> np.
     raise AssertionError("unreachable: a chunk failed to convert but every cell converts")
 
 
+def _read_header(path, reader) -> tuple[list, int]:
+    """The first non-blank row (stripped names) and its line; checked for empty/duplicate names."""
+    for cells in reader:
+        if cells and any(c.strip() for c in cells):
+            header = [c.strip() for c in cells]
+            _check_header(path, header, reader.line_num)
+            return header, reader.line_num
+    raise RigIOError(f"{path}: empty file (no header row)")
+
+
+def _read_rows(path, reader, header, idx) -> tuple[list, list]:
+    """The numbers of columns ``idx`` of every data row, converted a chunk at a time."""
+    chunks, lines = [], []
+    cells_buf, lines_buf, n, width = [], [], 0, len(header)
+
+    def flush():
+        nonlocal cells_buf, lines_buf, n
+        chunks.append(_convert(path, header, idx, cells_buf, lines_buf, n))
+        lines.append(np.asarray(lines_buf, dtype=np.int64))
+        n += len(cells_buf)
+        cells_buf, lines_buf = [], []
+
+    for cells in reader:
+        if len(cells) != width:
+            if not any(c.strip() for c in cells):
+                continue  # a blank line
+            raise RigIOError(f"{path}: line {reader.line_num} (data row "
+                             f"{n + len(cells_buf) + 1}) has {len(cells)} cells, the header has "
+                             f"{width} columns")
+        cells_buf.append([cells[j] for j in idx])
+        lines_buf.append(reader.line_num)
+        if len(cells_buf) >= CSV_CHUNK_ROWS:
+            flush()
+    if cells_buf:
+        flush()
+    return chunks, lines
+
+
 def _read_csv(path, choose_columns) -> CsvTable:
     """Read a CSV file in chunks: the header (blank lines skipped, a BOM ignored), then
     ``choose_columns(header, header_line) -> [column names]`` (which raises on a bad header), then
@@ -332,43 +370,16 @@ def _read_csv(path, choose_columns) -> CsvTable:
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
-            header, hl = None, 0
-            for cells in reader:
-                if cells and any(c.strip() for c in cells):
-                    header, hl = [c.strip() for c in cells], reader.line_num
-                    break
-            if header is None:
-                raise RigIOError(f"{path}: empty file (no header row)")
-            _check_header(path, header, hl)
+            header, hl = _read_header(path, reader)
             cols = list(choose_columns(header, hl))
-            idx = [header.index(c) for c in cols]
-            chunks, all_lines = [], []
-            cells_buf, lines_buf, n = [], [], 0
-            width = len(header)
-            for cells in reader:
-                if not cells or (len(cells) != width and not any(c.strip() for c in cells)):
-                    continue
-                if len(cells) != width:
-                    raise RigIOError(f"{path}: line {reader.line_num} (data row "
-                                     f"{n + len(cells_buf) + 1}) has {len(cells)} cells, the "
-                                     f"header has {width} columns")
-                cells_buf.append([cells[j] for j in idx])
-                lines_buf.append(reader.line_num)
-                if len(cells_buf) >= CSV_CHUNK_ROWS:
-                    chunks.append(_convert(path, header, idx, cells_buf, lines_buf, n))
-                    all_lines.append(np.asarray(lines_buf, dtype=np.int64))
-                    n += len(cells_buf)
-                    cells_buf, lines_buf = [], []
-            if cells_buf:
-                chunks.append(_convert(path, header, idx, cells_buf, lines_buf, n))
-                all_lines.append(np.asarray(lines_buf, dtype=np.int64))
+            chunks, lines = _read_rows(path, reader, header, [header.index(c) for c in cols])
     except UnicodeDecodeError as exc:
         raise RigIOError(f"{path}: not a UTF-8 text file ({exc})") from None
     except csv.Error as exc:
         raise RigIOError(f"{path}: malformed CSV: {exc}") from None
     vals = np.concatenate(chunks) if chunks else np.empty((0, len(cols)))
-    lines = np.concatenate(all_lines) if all_lines else np.empty(0, dtype=np.int64)
-    return CsvTable(header, hl, cols, vals, lines)
+    all_lines = np.concatenate(lines) if lines else np.empty(0, dtype=np.int64)
+    return CsvTable(header, hl, cols, vals, all_lines)
 
 
 def _check_columns(path, header, allowed: list[str], line: int = 1) -> None:
