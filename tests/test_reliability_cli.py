@@ -84,6 +84,9 @@ def test_plausibility_and_conditioning_by_hand():
     assert not c.passed and c.value == 3.0  # 1000 < 5000/3, 16000 > 15000, |(30,40)| = 50 > 49
     assert "EA_N[2] = 1000" in c.message and "EA_N[3] = 16000" in c.message
     assert "anchors_mm[2] = (30, 40) mm is 50 mm from the nominal" in c.message
+    f = selfcheck.check_plausibility([selfcheck.Bound("b", np.array([0.0, 20.0, 20.5]), 0.0,
+                                                      unit=" mm", low=0.0, high=20.0)])
+    assert f.message == "b[3] = 20.5 mm is outside [0, 20] mm"
     assert selfcheck.condition_of(np.diag([2.0, 1e-12])) == pytest.approx(2e12)
     res = selfcheck.check_fit(np.zeros(10), 0.1, [], n_fitted=2, jacobian=np.diag([2.0, 1e-12]))
     assert [x.name for x in res.failed] == ["conditioning"]

@@ -59,7 +59,8 @@ class Bound:
 
     ``factor``: ``nominal / factor <= value <= nominal * factor`` (positive scale parameters);
     ``tolerance``: ``|value - nominal| <= tolerance`` (per entry; for an (m, 2) array of points,
-    the distance of each point); ``unit`` names the unit in messages."""
+    the distance of each point); ``low``, ``high``: absolute limits of every entry; ``unit``
+    names the unit in messages."""
 
     name: str
     value: np.ndarray
@@ -67,6 +68,8 @@ class Bound:
     factor: float | None = None
     tolerance: float | None = None
     unit: str = ""
+    low: float | None = None
+    high: float | None = None
 
     def violations(self) -> list[str]:
         v = np.asarray(self.value, dtype=np.float64)
@@ -87,6 +90,11 @@ class Bound:
                 out.append(f"{self.name}[{i + 1}] = {_fmt(here)}{self.unit} is "
                            f"{float(np.asarray(d).ravel()[i]):.6g}{self.unit} from the nominal "
                            f"(tolerance {self.tolerance:g}{self.unit})")
+        lo = -np.inf if self.low is None else self.low
+        hi = np.inf if self.high is None else self.high
+        for i in np.flatnonzero(((v < lo) | (v > hi)).ravel()):
+            out.append(f"{self.name}[{i + 1}] = {float(v.ravel()[i]):.6g}{self.unit} is outside "
+                       f"[{lo:g}, {hi:g}]{self.unit}")
         return out
 
 
@@ -224,15 +232,14 @@ def elastostatic_bounds(model, limits: Limits = DEFAULT_LIMITS) -> list[Bound]:
     ``EA_factor``, exit points and zero lengths within their tolerances, friction half widths in
     [0, ``max_friction_half_width_mm``]."""
     mech = model.mechanism
-    half = limits.max_friction_half_width_mm / 2
     return [
         Bound("EA_N", model.EA_N, mech.cable_EA_N, factor=limits.EA_factor, unit=" N"),
         Bound("anchors_mm", model.anchors_mm, mech.anchors_mm,
               tolerance=limits.anchor_tolerance_mm, unit=" mm"),
         Bound("zero_length_mm", model.zero_length_mm, 0.0,
               tolerance=limits.zero_length_tolerance_mm, unit=" mm"),
-        Bound("friction_half_width_mm", model.friction_half_width_mm, half, tolerance=half,
-              unit=" mm"),
+        Bound("friction_half_width_mm", model.friction_half_width_mm, 0.0, unit=" mm", low=0.0,
+              high=limits.max_friction_half_width_mm),
     ]
 
 
