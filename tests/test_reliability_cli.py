@@ -20,7 +20,7 @@ from cdpm_env import values
 from cdpm_env.cli import calibrate, compensate
 from cdpm_env.cli.rigfiles import RigIOError, read_measured_csv, write_measured_csv
 from cdpm_env.identify import selfcheck, streaming
-from cdpm_env.identify.elastostatic import identify_elastostatic
+from cdpm_env.identify.elastostatic import ElastostaticPrior, identify_elastostatic
 from cdpm_env.identify.planning import plan_measurements
 from cdpm_env.model.mechanism import li2023
 from cdpm_env.sim.rig import Rig
@@ -100,8 +100,14 @@ def test_good_identification_passes_its_check(measured):
     chk = selfcheck.check_elastostatic(ident, y, ident.model.predict(c))
     assert chk.passed, chk.reason
     r = (y - ident.model.predict(c)).ravel()
-    assert chk.chi2 == pytest.approx(np.sum((r / 0.16) ** 2))
-    assert chk.p_value == pytest.approx(stats.chi2.sf(chk.chi2, 80 - 20))
+    # with the prior's 20 rows as pseudo-observations: dof = 80 + 20 - 20
+    rp = (ident.x - ident.parameter_map.x_of(ElastostaticPrior().mean_model(li2023()).theta)) / \
+        ident.parameter_map.x_of(ElastostaticPrior().sigma_theta(li2023()))
+    assert chk.dof == 80
+    assert chk.chi2 == pytest.approx(np.sum((r / 0.16) ** 2) + np.sum(rp**2))
+    assert chk.p_value == pytest.approx(stats.chi2.sf(chk.chi2, 80))
+    no_prior = selfcheck.check_elastostatic(ident, y, ident.model.predict(c), prior=None)
+    assert no_prior.dof == 60 and no_prior.chi2 == pytest.approx(np.sum((r / 0.16) ** 2))
 
 
 # --------------------------------------------------------- defect 2: garbage with exit 0

@@ -151,23 +151,30 @@ def check_convergence(converged: bool) -> Check:
 
 
 def check_residual(residuals_mm, noise_sigma_mm: float, n_fitted: int,
-                   limits: Limits = DEFAULT_LIMITS) -> tuple[Check, float, int, float]:
-    """The chi-square test; returns the check, S, dof and the p-value."""
+                   limits: Limits = DEFAULT_LIMITS, prior_residuals=None
+                   ) -> tuple[Check, float, int, float]:
+    """The chi-square test; returns the check, S, dof and the p-value.
+
+    ``prior_residuals``: the whitened prior rows ``(x - x_prior) / prior_sigma`` of a
+    regularised fit; they count as observations (a Gaussian prior is k pseudo-observations, so
+    the degrees of freedom are ``n_obs + k - k``)."""
     r = np.asarray(residuals_mm, dtype=np.float64).ravel()
+    rp = np.zeros(0) if prior_residuals is None else np.asarray(prior_residuals, float).ravel()
     if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
         raise ValueError(f"noise_sigma_mm must be finite and > 0, got {float(noise_sigma_mm)!r}")
-    dof = int(r.size - n_fitted)
-    if not np.all(np.isfinite(r)):
+    dof = int(r.size + rp.size - n_fitted)
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(rp))):
         return Check("residual", False, "non-finite residuals"), float("nan"), dof, float("nan")
     if dof <= 0:
         return (Check("residual", False, f"{r.size} observations for {n_fitted} parameters: no "
                       "degrees of freedom to test the fit"), float("nan"), dof, float("nan"))
-    S = float(np.sum((r / noise_sigma_mm) ** 2))
+    S = float(np.sum((r / noise_sigma_mm) ** 2) + np.sum(rp**2))
     p = float(stats.chi2.sf(S, dof))
     red = S / dof
     rms = float(np.sqrt(np.mean(r**2)))
     ok = not (p < limits.alpha and red > limits.max_reduced_chi2)
-    msg = (f"chi2 = {S:.6g} on {dof} degrees of freedom (reduced {red:.4g}, p = {p:.3g}); "
+    msg = (f"chi2 = {S:.6g} on {dof} degrees of freedom"
+           + (" (prior rows included)" if rp.size else "") + f" (reduced {red:.4g}, p = {p:.3g}); "
            f"residual rms {rms:.4g} mm per axis against a camera noise of {noise_sigma_mm:g} mm")
     if not ok:
         msg += (f": the model does not explain the data (p < {limits.alpha:g} and reduced chi2 "
@@ -209,6 +216,7 @@ def check_fit(
     condition_number: float | None = None,
     jacobian=None,
     limits: Limits = DEFAULT_LIMITS,
+    prior_residuals=None,
 ) -> SelfCheck:
     """Run the four checks of the module docstring.
 
@@ -218,11 +226,13 @@ def check_fit(
     n_fitted : number of fitted parameters (degrees of freedom lost).
     converged : what the solver said.
     condition_number or jacobian : the conditioning of the fit (one of them).
+    prior_residuals : whitened prior rows of a regularised fit (:func:`check_residual`).
     """
     if (condition_number is None) == (jacobian is None):
         raise ValueError("give exactly one of condition_number and jacobian")
     cond = condition_of(jacobian) if jacobian is not None else float(condition_number)
-    res, S, dof, p = check_residual(residuals_mm, noise_sigma_mm, n_fitted, limits)
+    res, S, dof, p = check_residual(residuals_mm, noise_sigma_mm, n_fitted, limits,
+                                    prior_residuals)
     return SelfCheck((check_convergence(converged), res, check_plausibility(bounds),
                       check_conditioning(cond, limits)), chi2=S, dof=dof, p_value=p)
 
@@ -244,14 +254,25 @@ def elastostatic_bounds(model, limits: Limits = DEFAULT_LIMITS) -> list[Bound]:
 
 
 def check_elastostatic(identification, measured_mm, predicted_mm,
-                       limits: Limits = DEFAULT_LIMITS) -> SelfCheck:
+                       limits: Limits = DEFAULT_LIMITS, prior="default") -> SelfCheck:
     """:func:`check_fit` on an :class:`ElastostaticIdentification` (its converged flag, its
-    condition number, :func:`elastostatic_bounds` of its model)."""
+    condition number, :func:`elastostatic_bounds` of its model) fitted with ``prior`` (the
+    default :class:`ElastostaticPrior`, another one, or None), whose rows enter the chi-square."""
+    from cdpm_env.identify.elastostatic import ElastostaticPrior
+
     r = np.asarray(measured_mm, dtype=np.float64) - np.asarray(predicted_mm, dtype=np.float64)
+    rp = None
+    if prior is not None:
+        pri = ElastostaticPrior() if isinstance(prior, str) else prior
+        model, pmap = identification.model, identification.parameter_map
+        mean = pri.mean_model(model.mechanism, model.pulley_radius_mm)
+        rp = (identification.x - pmap.x_of(mean.theta)) / pmap.x_of(
+            pri.sigma_theta(model.mechanism))
     return check_fit(r, identification.noise_sigma_mm,
                      elastostatic_bounds(identification.model, limits),
                      n_fitted=len(identification.x), converged=identification.success,
-                     condition_number=identification.condition_number, limits=limits)
+                     condition_number=identification.condition_number, limits=limits,
+                     prior_residuals=rp)
 
 
 def check_model(model, limits: Limits = DEFAULT_LIMITS) -> Check:
