@@ -114,7 +114,7 @@ def _start_sweep(tmp_path, kind):
     code = SWEEP.format(tests=str(TESTS), pids=str(pids), cache=str(cache), kind=kind)
     p = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, text=True,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}, start_new_session=True)
     # the 3 fast cells are cached and both slow ones run
     _wait_for(lambda: _cached(cache) >= 3 and len(list(pids.iterdir())) >= 2 or
               p.poll() is not None, what="the fast cells")
@@ -157,7 +157,7 @@ def test_one_ctrl_c_stops_the_sweep_within_seconds_and_keeps_finished(tmp_path, 
     p, _, cache = _start_sweep(tmp_path, kind)
     family = _descendants(p.pid)
     t0 = time.monotonic()
-    p.send_signal(signal.SIGINT)
+    os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
     out, err = p.communicate(timeout=60)
     assert time.monotonic() - t0 < 10.0, (out, err)
     assert p.returncode == 130, err
