@@ -1,7 +1,9 @@
 """Outputs of a comparison: ``results.csv``, ``summary.json``, ``records.json``, ``report.md``, plots.
 
-Every file is written atomically (:func:`experiments.cache.atomic_write`): a failed write leaves
-the previous file or none, never half of one. Plots use matplotlib's Agg canvas directly (no
+The files of a run are one unit (:mod:`experiments.outputs`): :func:`write_all` writes them
+into a staging directory beside ``out_dir`` with a ``manifest.json`` of their hashes and swaps it
+in at the end, so ``out_dir`` holds the previous run's complete set or this run's, never a mix;
+a failure or a kill before the swap leaves the previous set as it was. Plots use matplotlib's Agg canvas directly (no
 pyplot, no global backend change).
 
 ``summary.json`` (public schema)::
@@ -382,12 +384,12 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
 # ------------------------------------------------------------------------------ the report
 
 
-def _section(make_section: Callable, records, out_dir) -> str | None:
-    """``make_section(records, out_dir)``; a failure there is reported in the section and warned
-    about, so the rest of the report is still written."""
+def _section(make_section: Callable, records, out_dir, plots: bool) -> str | None:
+    """``make_section(records, out_dir, plots=plots)``; a failure there is reported in the
+    section and warned about, so the rest of the report is still written."""
     name = getattr(make_section, "__qualname__", repr(make_section))
     try:
-        return make_section(list(records), Path(out_dir))
+        return make_section(list(records), Path(out_dir), plots=plots)
     except Exception as exc:  # noqa: BLE001 - the rest of the report must still be written
         warnings.warn(f"report: section {name} failed: {exc!r}", stacklevel=2)
         tb = "".join(traceback.format_exception_only(type(exc), exc)).strip()
@@ -429,22 +431,27 @@ def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[P
 def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = None,
               benchmark: Mapping | None = None, plots: bool = True,
               sections: Sequence[Callable] = ()) -> dict:
-    """Write results.csv, records.json, summary.json, the plots and report.md into ``out_dir``.
+    """Write results.csv, records.json, summary.json, the plots (unless ``plots=False``: then no
+    PNG at all) and report.md as one unit into ``out_dir`` (module docstring).
 
     Returns the summary. ``benchmark`` is the output of :func:`experiments.optimizer_benchmark.run_config`
-    (or its ``summary``); each of ``sections`` is called as ``section(records, out_dir)`` and
-    returns a Markdown section of the report (e.g. :func:`experiments.paper.paper_section`).
+    (or its ``summary``); each of ``sections`` is called as ``section(records, out_dir,
+    plots=plots)`` and returns a Markdown section of the report (e.g.
+    :func:`experiments.paper.paper_section`).
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from experiments.outputs import staged_output
+
     records = list(records)
     summary = build_summary(records, config=config, benchmark=benchmark)
-    write_results_csv(records, out_dir / "results.csv")
-    write_json(records, out_dir / "records.json")
-    write_json(summary, out_dir / "summary.json")
-    files = make_plots(records, out_dir, summary) if plots else []
-    sections_md = [_section(make, records, out_dir) for make in sections]
-    text = report_md(records, summary, plots=files, out_dir=out_dir, benchmark=benchmark,
-                     sections_md=sections_md)
-    atomic_write(out_dir / "report.md", text)
+    with staged_output(out_dir) as stage:
+        write_results_csv(records, stage / "results.csv")
+        write_json(records, stage / "records.json")
+        write_json(summary, stage / "summary.json")
+        files = make_plots(records, stage, summary) if plots else []
+        sections_md = [_section(make, records, stage, plots) for make in sections]
+        text = report_md(records, summary, plots=files, out_dir=stage, benchmark=benchmark,
+                         sections_md=sections_md)
+        text += ("\n_The files of this directory are one run's; `manifest.json` holds their "
+                 "sha256 (`experiments.outputs.verify_outputs`)._\n")
+        atomic_write(stage / "report.md", text)
     return summary

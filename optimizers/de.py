@@ -30,11 +30,16 @@ class DifferentialEvolution(Optimizer):
         S = max(5, int(popsize) * d)
         maxiter = max(0, math.ceil(objective.budget / S) - 1)
         generations = 0
+        raised: list[BaseException] = []
 
         def f(xt):
             nonlocal generations
             X = np.atleast_2d(np.asarray(xt).T)
-            values = objective(X)
+            try:
+                values = objective(X)
+            except BaseException as exc:  # scipy replaces it by its own message: keep ours
+                raised.append(exc)
+                raise
             generations += 1
             if values.shape[0] < X.shape[0]:
                 raise BudgetExhausted
@@ -48,6 +53,13 @@ class DifferentialEvolution(Optimizer):
             )
         except BudgetExhausted:
             return max(0, generations - 1), Stop.budget(objective.budget, truncated=True)
+        except Exception:
+            # the objective's own error (NaN, shape...), not scipy's "map-like callable" text
+            if raised and not isinstance(raised[0], BudgetExhausted):
+                raise raised[0] from None
+            if raised:
+                return max(0, generations - 1), Stop.budget(objective.budget, truncated=True)
+            raise
         if res.success:  # scipy's population-spread test (tol, atol)
             return int(res.nit), Stop(Status.CONVERGED, {"tol": tol})
         return int(res.nit), Stop(Status.SCHEDULE_DONE, {"maxiter": maxiter})

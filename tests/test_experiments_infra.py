@@ -262,7 +262,7 @@ def synthetic_records(methods=("none", "issa", "issa+idw10"), seeds=(0, 1, 2, 3)
     return out
 
 
-def fake_paper(records, out_dir):
+def fake_paper(records, out_dir, plots=True):
     return f"## Paper reproduction\n\n{len(records)} cells\n"
 
 
