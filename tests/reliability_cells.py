@@ -36,6 +36,7 @@ def sleep_cell(spec: SleepSpec) -> dict:
     Path(spec.pid_dir, str(os.getpid())).touch()
     if spec.die_once and not os.path.exists(spec.die_once):
         Path(spec.die_once).touch()
+        time.sleep(spec.sleep_s)  # the results of the cells before it reach the parent first
         os.kill(os.getpid(), signal.SIGKILL)
     time.sleep(spec.sleep_s)
     return {"i": spec.i, "value": expected(spec.i)}

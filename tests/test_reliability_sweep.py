@@ -170,7 +170,7 @@ def test_one_ctrl_c_stops_the_sweep_within_seconds_and_keeps_finished(tmp_path, 
 
 def test_process_worker_killed_mid_sweep_stops_with_clear_error(tmp_path):
     specs, pid_dir = _specs(tmp_path, fast=3, slow=0)
-    specs.append(SleepSpec(50, 0.05, str(pid_dir), die_once=str(tmp_path / "died")))
+    specs.append(SleepSpec(50, 1.0, str(pid_dir), die_once=str(tmp_path / "died")))
     cache = CellCache(tmp_path / "cache")
     # the fast cells first, so that they finish before the worker dies
     ex = make_executor("process", 1)
@@ -272,14 +272,14 @@ else:
         ok = real(a, b)
         os.kill(os.getpid(), signal.SIGKILL)
     outputs.exchange = exchange
-report.write_all(recs, {out!r}, plots=False, paper=False)
+report.write_all(recs, {out!r}, plots=False)
 """
 
 
 @pytest.mark.parametrize("where", ["after_first_file", "after_swap"])
 def test_kill_mid_write_leaves_one_complete_set(tmp_path, where):
     out = tmp_path / "out"
-    report.write_all(_records(1), out, plots=False, paper=False)
+    report.write_all(_records(1), out, plots=False)
     (out / ".cache").mkdir()
     (out / ".cache" / "kept.json").write_text("{}")
     old = {n: (out / n).read_bytes() for n in ("results.csv", "summary.json", "records.json")}
@@ -297,7 +297,7 @@ def test_kill_mid_write_leaves_one_complete_set(tmp_path, where):
     else:
         assert all(new[n] != old[n] for n in old)
         # the next write clears what the killed run left, and keeps the cache
-        report.write_all(_records(3), out, plots=False, paper=False)
+        report.write_all(_records(3), out, plots=False)
         assert [d.name for d in tmp_path.iterdir() if ".new-" in d.name] == []
         assert verify_outputs(out) == []
     assert (out / ".cache" / "kept.json").read_text() == "{}"
@@ -305,8 +305,8 @@ def test_kill_mid_write_leaves_one_complete_set(tmp_path, where):
 
 def test_manifest_detects_a_mixed_set(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    report.write_all(_records(1), a, plots=False, paper=False)
-    report.write_all(_records(2), b, plots=False, paper=False)
+    report.write_all(_records(1), a, plots=False)
+    report.write_all(_records(2), b, plots=False)
     (a / "summary.json").write_bytes((b / "summary.json").read_bytes())
     assert verify_outputs(a) == ["summary.json: differs from the manifest (another run's file?)"]
 

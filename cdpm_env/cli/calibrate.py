@@ -125,9 +125,10 @@ def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEF
 
 
 def _one_based_rows(message: str, data) -> str:
-    """A library message's 0-based array row ``row K`` as the file's ``line L (data row K+1)``."""
+    """A library message's array row ``row K`` (1-based, :func:`cdpm_env.validation.row_label`)
+    as the file's ``line L (data row K)``."""
     def sub(mt):
-        r = int(mt.group(1))
+        r = int(mt.group(1)) - 1
         return data.where(r) if 0 <= r < data.commands_mm.shape[0] else mt.group(0)
 
     return re.sub(r"\brow (\d+)\b", sub, message)
