@@ -10,7 +10,7 @@ from cdpm_env.sim.rig import Rig, RigFault, RigResult
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task.targets import line_p2p3, static_points
 
-LI = load_scenario("li2023")
+LI = load_scenario("li2023_rigid")  # the contract law l0 = c + dl + delta without effects
 
 
 def nominal(rig, P):
@@ -51,7 +51,7 @@ def test_friction_hysteresis_grows_with_friction_and_vanishes_without():
 
 
 def test_free_length_law_and_friction_state():
-    rig = Rig("li2023", truth_seed=3)
+    rig = Rig("li2023_rigid", truth_seed=3)
     c = nominal(rig, line_p2p3(10))
     res = rig.execute(c)
     b = rig.truth.friction_half_width_mm

@@ -20,6 +20,10 @@ are wrapped to (-pi, pi], so the model is valid for wrap changes below half a tu
 a frame whose pulleys are small compared with it). With r = 0 every function reduces exactly
 (bit for bit) to Eq. 1.
 
+The tension law of a cable (:class:`LinearElasticLaw`) is the other half of a cable: the
+equilibrium solvers take it as an object, so that another law (e.g. an elastic catenary) plugs
+in without touching them.
+
 All functions are pure: nothing is cached at module level.
 """
 
@@ -32,6 +36,44 @@ from typing import Any
 import numpy as np
 
 HOME_MM = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class LinearElasticLaw:
+    """Tension-only linear elastic cable with a compliance in series:
+
+        T_i = k_i max(0, lambda_i - l0_i),   k_i = 1 / (l0_i / EA_i + c_i),
+
+    ``c_i`` = ``series_compliance_mm_per_N`` (m,) or scalar: the elastic routing between drive and
+    exit pulley (``L_r / EA_i``) and the frame at the exit point (``1 / k_frame``); with c = 0,
+    ``k_i = EA_i / l0_i`` exactly (the contract's law, computed as that quotient, bit for bit).
+
+    The hook for other laws (used by :mod:`cdpm_env.model.statics` and
+    :mod:`cdpm_env.sim.dynamics`): a law object has ``linear`` (bool) and
+    ``stiffness_N_per_mm(EA (m,), l0 (m, n)) -> k (m, n)``; a law with ``linear = False`` also
+    has ``tension(lam (m, n), l0 (m, n), k (m, n)) -> (T, dT/dlambda, energy)``, each (m, n), with
+    T >= 0, the energy's lambda-derivative equal to T, and convex energy (the statics minimise
+    its sum).
+    """
+
+    series_compliance_mm_per_N: Any = 0.0
+    linear = True
+
+    def stiffness_N_per_mm(self, EA_N: np.ndarray, free_length_mm: np.ndarray) -> np.ndarray:
+        """k (m, n) for cable-major free lengths (m, n) (or (m,) for one pose)."""
+        EA = np.asarray(EA_N, dtype=np.float64)
+        l0 = np.asarray(free_length_mm, dtype=np.float64)
+        c = np.asarray(self.series_compliance_mm_per_N, dtype=np.float64)
+        col = (slice(None), None) if l0.ndim == 2 else (slice(None),)
+        if not np.any(c):
+            return EA[col] / l0
+        c = np.broadcast_to(c, EA.shape)
+        return 1.0 / (l0 / EA[col] + c[col])
+
+    @property
+    def is_plain(self) -> bool:
+        """True when there is no series compliance (k = EA / l0)."""
+        return not np.any(np.asarray(self.series_compliance_mm_per_N))
 
 
 @dataclass(frozen=True)
@@ -152,3 +194,41 @@ def _geometry(lay: PulleyLayout, px: np.ndarray, py: np.ndarray):
     ux = (r * cx - d * ex) / t
     uy = (r * cy - d * ey) / t
     return lam, np.stack([ux, uy], axis=-1), t
+
+
+def geometry_cable_major(lay: PulleyLayout, px: np.ndarray, py: np.ndarray):
+    """:func:`cable_geometry` for positions ``px``, ``py`` (n,), returning cable-major (m, n)
+    arrays ``lam, ux, uy, t`` (the statics' layout), the same formulas written with fewer
+    temporaries: the wrap change is ``atan2(c_home x c, c_home . c)`` with c the unit vector
+    from the centre to the tangent point (equal to the wrapped difference of polar angles)."""
+    if lay.radius_mm == 0.0:
+        lam, u, t = _geometry(lay, px[:, None], py[:, None])
+        return lam.T, u[..., 0].T, u[..., 1].T, t.T
+    r = lay.radius_mm
+    C = lay.centres_mm
+    ex = px[None, :] - C[:, 0:1]
+    ey = py[None, :] - C[:, 1:2]
+    d2 = ex * ex
+    d2 += ey * ey
+    d = np.sqrt(d2)
+    if np.any(d <= r):
+        raise ValueError("a point lies inside a pulley (distance to its centre <= radius)")
+    inv = 1.0 / d
+    ex *= inv
+    ey *= inv
+    d2 -= r * r
+    t = np.sqrt(d2, out=d2)
+    cos_a = r * inv
+    sin_a = t * inv
+    sin_a *= lay.side[:, None]
+    cx = cos_a * ex - sin_a * ey
+    cy = cos_a * ey + sin_a * ex
+    hx = np.cos(lay.beta_home)[:, None]
+    hy = np.sin(lay.beta_home)[:, None]
+    dbeta = np.arctan2(hx * cy - hy * cx, hx * cx + hy * cy)
+    dbeta *= (lay.side * r)[:, None]
+    lam = t - dbeta
+    inv_t = 1.0 / t
+    ux = (r * cx - d * ex) * inv_t
+    uy = (r * cy - d * ey) * inv_t
+    return lam, ux, uy, t

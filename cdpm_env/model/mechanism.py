@@ -40,6 +40,9 @@ def weight_of(mass_kg: float) -> np.ndarray:
 
 
 MECHANISM_KEYS = ("anchors_mm", "mass_kg", "cable_EA_N", "pretension_N")
+#: Design values a file may leave out, with their defaults (fixed exit points, linear drives).
+MECHANISM_OPTIONAL = {"pulley_radius_mm": 0.0, "drive_type": "linear", "drum_radius_mm": 0.0}
+DRIVE_TYPES = ("linear", "winch")
 
 
 def _finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
@@ -96,12 +99,21 @@ class Mechanism:
     mass_kg : end-effector mass.
     cable_EA_N : nominal axial stiffness E*A of every cable, N.
     pretension_N : the tension the controller's pretension rule aims for, N.
+    pulley_radius_mm : design radius of the exit pulleys (0: fixed exit points, Eq. 1); the
+        anchors are then the tangent points at the home pose (:mod:`cdpm_env.model.cables`).
+    drive_type : ``"linear"`` (linear motor modules pulling the cable, the paper's rig) or
+        ``"winch"`` (a drum of ``drum_radius_mm`` winds the cable).
+    drum_radius_mm : design drum radius of a winch (> 0 for ``"winch"``, 0 for ``"linear"``);
+        the drum circumference 2 pi R is the period of the winding error (docs/physics.md).
     """
 
     anchors_mm: np.ndarray
     mass_kg: float
     cable_EA_N: float
     pretension_N: float
+    pulley_radius_mm: float = 0.0
+    drive_type: str = "linear"
+    drum_radius_mm: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "anchors_mm", validate_anchors(self.anchors_mm))
@@ -112,6 +124,23 @@ class Mechanism:
             "pretension_N",
             _finite_positive("pretension_N", self.pretension_N, allow_zero=True),
         )
+        r = _finite_positive("pulley_radius_mm", self.pulley_radius_mm, allow_zero=True)
+        if r > 0 and np.any(np.hypot(*self.anchors_mm.T) <= r):
+            raise ValueError("pulley_radius_mm must be smaller than the anchors' distance to the "
+                             "home pose")
+        object.__setattr__(self, "pulley_radius_mm", r)
+        if self.drive_type not in DRIVE_TYPES:
+            raise ValueError(f"drive_type must be one of {DRIVE_TYPES}, got {self.drive_type!r}")
+        R = _finite_positive("drum_radius_mm", self.drum_radius_mm, allow_zero=True)
+        if (self.drive_type == "winch") != (R > 0):
+            raise ValueError("drum_radius_mm must be > 0 for drive_type 'winch' and 0 for "
+                             f"'linear', got {R} with {self.drive_type!r}")
+        object.__setattr__(self, "drum_radius_mm", R)
+
+    @property
+    def drum_circumference_mm(self) -> float:
+        """2 pi R of a winch's drum (0 for linear drives): the period of the winding error."""
+        return 2.0 * np.pi * self.drum_radius_mm
 
     @property
     def m(self) -> int:
@@ -157,20 +186,27 @@ class Mechanism:
         return np.all(dist <= -margin_mm, axis=1)
 
     def to_mapping(self) -> dict:
-        """The ``[mechanism]`` table of a scenario TOML."""
-        return {
+        """The ``[mechanism]`` table of a scenario TOML (optional design values only where they
+        differ from their defaults)."""
+        out = {
             "anchors_mm": self.anchors_mm.tolist(),
             "mass_kg": self.mass_kg,
             "cable_EA_N": self.cable_EA_N,
             "pretension_N": self.pretension_N,
         }
+        for k, default in MECHANISM_OPTIONAL.items():
+            if getattr(self, k) != default:
+                out[k] = getattr(self, k)
+        return out
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], where: str = "[mechanism]") -> Mechanism:
         """Build from a ``[mechanism]`` table; unknown or missing keys raise ``ValueError``."""
-        check_table_keys(where, table, MECHANISM_KEYS)
+        if isinstance(table, Mapping):
+            table = {**MECHANISM_OPTIONAL, **table}
+        check_table_keys(where, table, MECHANISM_KEYS + tuple(MECHANISM_OPTIONAL))
         try:
-            return cls(**{k: table[k] for k in MECHANISM_KEYS})
+            return cls(**{k: table[k] for k in MECHANISM_KEYS + tuple(MECHANISM_OPTIONAL)})
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
 

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpm_env.model.cables import PulleyLayout, _geometry
+from cdpm_env.model.cables import PulleyLayout, geometry_cable_major
 
 EPS = np.finfo(np.float64).eps
 REG_LENGTH_MM = 200.0
@@ -76,11 +76,13 @@ def trilateration(anchors_mm: np.ndarray, lengths_mm: np.ndarray) -> np.ndarray:
     return b @ M.T
 
 
-def _evaluate(lay, ax, ay, px, py, l0, kk):
+def _evaluate(lay, ax, ay, px, py, l0, kk, law=None):
     """Geometry, tensions and force sums at positions ``px``, ``py`` (n,).
 
     Arrays are cable-major, (m, n): the sums over cables are m - 1 contiguous vector additions.
-    Returns lam, ux, uy, t, T, s (stretch, >= 0), Fx, Fy (spring forces, (n,)), Vs (energy, (n,)).
+    Returns lam, ux, uy, t, T, s, Fx, Fy, Vs: s is the stretch (>= 0) for the linear law and the
+    tangent stiffness dT/dlambda for a non-linear ``law``; Fx, Fy the spring forces (n,); Vs the
+    elastic energy (n,).
     """
     if lay.radius_mm == 0.0:
         ux = ax - px
@@ -94,16 +96,18 @@ def _evaluate(lay, ax, ay, px, py, l0, kk):
         uy *= t
         t = lam
     else:
-        lam, u, t = _geometry(lay, px[:, None], py[:, None])
-        lam, t = lam.T, t.T
-        ux = u[..., 0].T
-        uy = u[..., 1].T
-    s = lam - l0
-    np.maximum(s, 0.0, out=s)
-    T = kk * s
-    tmp = T * s
-    Vs = tmp.sum(axis=0)
-    Vs *= 0.5
+        lam, ux, uy, t = geometry_cable_major(lay, px, py)
+    if law is None or law.linear:
+        s = lam - l0
+        np.maximum(s, 0.0, out=s)
+        T = kk * s
+        tmp = T * s
+        Vs = tmp.sum(axis=0)
+        Vs *= 0.5
+    else:
+        T, s, e = law.tension(lam, l0, kk)
+        Vs = e.sum(axis=0)
+        tmp = np.empty_like(T)
     np.multiply(T, ux, out=tmp)
     Fx = tmp.sum(axis=0)
     np.multiply(T, uy, out=tmp)
@@ -111,23 +115,88 @@ def _evaluate(lay, ax, ay, px, py, l0, kk):
     return lam, ux, uy, t, T, s, Fx, Fy, Vs
 
 
-def _solve_chunk(lay, l0, EA, wx, wy, P0, tol, max_iter):
+def _newton_step(kk, ux, uy, t, T, s, fn, Fx, Fy, active, linear=True):
+    """The regularised Newton step (H + mu I)^-1 F of the active rows (0 for the others), and
+    the roundoff of V (one ulp of each length times its tension).
+
+    H = sum (k_taut - g) u u^T + sum(g) I with g = T / t, mu = |F| / REG_LENGTH_MM; k_taut is
+    k where the cable is taut (linear law) or the law's tangent stiffness ``s``."""
+    TL = (T * t).sum(axis=0)
+    g = T / t
+    q = np.multiply(kk, s > 0.0) if linear else s.copy()
+    q -= g
+    G = g.sum(axis=0)
+    G += fn * (1.0 / REG_LENGTH_MM)
+    qx = np.multiply(q, ux, out=g)
+    tmp = qx * ux
+    Hxx = tmp.sum(axis=0)
+    np.multiply(qx, uy, out=tmp)
+    Hxy = tmp.sum(axis=0)
+    q *= uy
+    q *= uy
+    Hyy = q.sum(axis=0)
+    Hxx += G
+    Hyy += G
+    det = Hxx * Hyy - Hxy * Hxy
+    scale = active / det
+    dPx = (Hyy * Fx - Hxy * Fy) * scale
+    dPy = (Hxx * Fy - Hxy * Fx) * scale
+    return dPx, dPy, TL
+
+
+def _backtrack(ev, idx, lay, ax, ay, px, py, dPx, dPy, L0, kk, Vs, TL, wx, wy, vtol, law):
+    """Halve the step of rows ``idx`` until the potential does not increase (beyond its
+    roundoff); writes the accepted points and their evaluation into ``ev`` in place."""
+    alpha = np.ones(idx.size)
+    sub_ok = np.zeros(idx.size, dtype=bool)
+    Li, ki, Vi, TLi = L0[:, idx], kk[:, idx], Vs[idx], TL[idx]
+    for _ in range(40):
+        alpha = np.where(sub_ok, alpha, alpha * 0.5)
+        tx = px[idx] + alpha * dPx[idx]
+        ty = py[idx] + alpha * dPy[idx]
+        e2 = _evaluate(lay, ax, ay, tx, ty, Li, ki, law)
+        d2 = e2[8] - Vi - alpha * (wx * dPx[idx] + wy * dPy[idx])
+        sub_ok = d2 <= vtol * (TLi + 1.0)
+        if sub_ok.all():
+            break
+    for j in range(6):
+        ev[j][:, idx] = e2[j]
+    for j in range(6, 9):
+        ev[j][idx] = e2[j]
+    return tx, ty
+
+
+class _Output:
+    """The chunk's result arrays, filled as rows converge (the working set shrinks)."""
+
+    def __init__(self, m, n):
+        self.P = np.empty((n, 2))
+        self.T = np.empty((m, n))
+        self.s = np.empty((m, n))
+        self.F = np.empty(n)
+
+    def store(self, r, px, py, T, s, fn):
+        self.P[r, 0] = px
+        self.P[r, 1] = py
+        self.T[:, r] = T
+        self.s[:, r] = s
+        self.F[r] = fn
+
+
+def _solve_chunk(lay, l0, EA, wx, wy, P0, tol, max_iter, law=None):
     """Newton iterations for one chunk; ``l0`` is cable-major (m, n), ``P0`` (n, 2)."""
     m, n = l0.shape
     ax = lay.anchors_mm[:, 0:1] if lay.radius_mm == 0.0 else None
     ay = lay.anchors_mm[:, 1:2] if lay.radius_mm == 0.0 else None
-    kk = EA[:, None] / l0
+    linear = law is None or law.linear
+    kk = EA[:, None] / l0 if law is None else law.stiffness_N_per_mm(EA, l0)
     vtol = 16.0 * EPS
-    out_P = np.empty((n, 2))
-    out_T = np.empty((m, n))
-    out_s = np.empty((m, n))
-    out_F = np.empty(n)
-
+    out = _Output(m, n)
     rows = np.arange(n)  # working set -> original rows
     px = P0[:, 0].copy()
     py = P0[:, 1].copy()
     L0 = l0
-    _, ux, uy, t, T, s, Fx, Fy, Vs = _evaluate(lay, ax, ay, px, py, L0, kk)
+    _, ux, uy, t, T, s, Fx, Fy, Vs = _evaluate(lay, ax, ay, px, py, L0, kk, law)
     Fx += wx
     Fy += wy
     it = 0
@@ -138,46 +207,19 @@ def _solve_chunk(lay, l0, EA, wx, wy, P0, tol, max_iter):
         if ndone == done.size:
             it -= 1
             break
-        # compact the working set when less than half of it is active
-        if ndone * 2 > done.size:
+        if ndone * 2 > done.size:  # compact the working set when less than half is active
             keep = ~done
-            r = rows[done]
-            out_P[r, 0] = px[done]
-            out_P[r, 1] = py[done]
-            out_T[:, r] = T[:, done]
-            out_s[:, r] = s[:, done]
-            out_F[r] = fn[done]
+            out.store(rows[done], px[done], py[done], T[:, done], s[:, done], fn[done])
             rows = rows[keep]
             px, py, L0, kk = px[keep], py[keep], L0[:, keep], kk[:, keep]
             ux, uy, t, T, s = ux[:, keep], uy[:, keep], t[:, keep], T[:, keep], s[:, keep]
             Fx, Fy, Vs, fn = Fx[keep], Fy[keep], Vs[keep], fn[keep]
             done = np.zeros(rows.size, dtype=bool)
-        # roundoff of V: one ulp of each length times its tension
-        TL = (T * t).sum(axis=0)
-        # Hessian H = sum (k_taut - g) u u^T + sum(g) I, g = T / t (buffers reused in place)
-        g = T / t
-        q = np.multiply(kk, s > 0.0)
-        q -= g
-        G = g.sum(axis=0)
-        G += fn * (1.0 / REG_LENGTH_MM)
-        qx = np.multiply(q, ux, out=g)
-        tmp = qx * ux
-        Hxx = tmp.sum(axis=0)
-        np.multiply(qx, uy, out=tmp)
-        Hxy = tmp.sum(axis=0)
-        q *= uy
-        q *= uy
-        Hyy = q.sum(axis=0)
-        Hxx += G
-        Hyy += G
-        det = Hxx * Hyy - Hxy * Hxy
-        scale = (~done) / det
-        dPx = (Hyy * Fx - Hxy * Fy) * scale
-        dPy = (Hxx * Fy - Hxy * Fx) * scale
+        dPx, dPy, TL = _newton_step(kk, ux, uy, t, T, s, fn, Fx, Fy, ~done, linear)
         # full Newton step; backtrack only the rows whose potential did not decrease
         npx = px + dPx
         npy = py + dPy
-        ev = _evaluate(lay, ax, ay, npx, npy, L0, kk)
+        ev = _evaluate(lay, ax, ay, npx, npy, L0, kk, law)
         dV = ev[8] - Vs - (wx * dPx + wy * dPy)
         bad = dV > vtol * (TL + 1.0)
         if bad.any():  # near the solution V is at its roundoff: accept a residual decrease
@@ -185,34 +227,14 @@ def _solve_chunk(lay, l0, EA, wx, wy, P0, tol, max_iter):
         if bad.any():
             idx = np.flatnonzero(bad)
             ev = list(ev)
-            alpha = np.ones(idx.size)
-            sub_ok = np.zeros(idx.size, dtype=bool)
-            Li, ki, Vi, TLi = L0[:, idx], kk[:, idx], Vs[idx], TL[idx]
-            for _ in range(40):
-                alpha = np.where(sub_ok, alpha, alpha * 0.5)
-                tx = px[idx] + alpha * dPx[idx]
-                ty = py[idx] + alpha * dPy[idx]
-                e2 = _evaluate(lay, ax, ay, tx, ty, Li, ki)
-                d2 = e2[8] - Vi - alpha * (wx * dPx[idx] + wy * dPy[idx])
-                sub_ok = d2 <= vtol * (TLi + 1.0)
-                if sub_ok.all():
-                    break
-            npx[idx] = tx
-            npy[idx] = ty
-            for j in range(6):
-                ev[j][:, idx] = e2[j]
-            for j in range(6, 9):
-                ev[j][idx] = e2[j]
+            npx[idx], npy[idx] = _backtrack(ev, idx, lay, ax, ay, px, py, dPx, dPy, L0, kk, Vs,
+                                            TL, wx, wy, vtol, law)
         px, py = npx, npy
         _, ux, uy, t, T, s, Fx, Fy, Vs = ev
         Fx = Fx + wx
         Fy = Fy + wy
-    out_P[rows, 0] = px
-    out_P[rows, 1] = py
-    out_T[:, rows] = T
-    out_s[:, rows] = s
-    out_F[rows] = np.sqrt(Fx * Fx + Fy * Fy)
-    return out_P, out_T, out_s, out_F, it
+    out.store(rows, px, py, T, s, np.sqrt(Fx * Fx + Fy * Fy))
+    return out.P, out.T, out.s, out.F, it
 
 
 def solve_equilibrium(
@@ -225,6 +247,7 @@ def solve_equilibrium(
     tol_N: float = 1e-9,
     *,
     max_iter: int = 60,
+    law=None,
 ) -> Equilibrium:
     """Equilibrium positions of the end-effector for every row of free lengths.
 
@@ -237,7 +260,12 @@ def solve_equilibrium(
     pulley_radius_mm : pulley radius (see :mod:`cdpm_env.model.cables`).
     P0 : optional (n, 2) or (2,) start; default the trilateration of ``free_length_mm``.
     tol_N : residual force tolerance, N.
+    law : the cables' tension law (default: T = EA / l0 max(0, lambda - l0)); a
+        :class:`cdpm_env.model.cables.LinearElasticLaw` with a series compliance (elastic routing,
+        frame), or any law with the interface documented there.
     """
+    if law is not None and law.linear and getattr(law, "is_plain", False):
+        law = None  # the contract's law, bit for bit
     lay = PulleyLayout.build(anchors_mm, pulley_radius_mm)
     m = lay.anchors_mm.shape[0]
     l0 = np.asarray(free_length_mm, dtype=np.float64)
@@ -274,11 +302,11 @@ def solve_equilibrium(
     for lo in range(0, n, CHUNK_ROWS):
         hi = min(n, lo + CHUNK_ROWS)
         Pc, Tc, sc, residual[lo:hi], it = _solve_chunk(
-            lay, l0T[:, lo:hi], EA, w[0], w[1], start[lo:hi], tol, max_iter
+            lay, l0T[:, lo:hi], EA, w[0], w[1], start[lo:hi], tol, max_iter, law
         )
         P[lo:hi] = Pc
         T[lo:hi] = Tc.T
-        taut[lo:hi] = (sc > 0.0).T
+        taut[lo:hi] = (Tc > 0.0).T if law is not None and not law.linear else (sc > 0.0).T
         iters = max(iters, it)
     ok = np.isfinite(residual) & np.all(np.isfinite(P), axis=1)
     if not ok.all():  # never hand out NaN: fall back to the start, flagged

@@ -100,12 +100,17 @@ class CableForces:
         body_damping_N_s_per_mm: float = 0.0,
         pulley_radius_mm: float = 0.0,
         damping_rate: str = "stretch",
+        series_compliance_mm_per_N: Any = 0.0,
     ) -> None:
         a = np.asarray(anchors_mm, dtype=np.float64)
         self.m = int(a.shape[0])
         self.ax = [float(v) for v in a[:, 0]]
         self.ay = [float(v) for v in a[:, 1]]
         self.EA = [float(v) for v in np.broadcast_to(np.asarray(EA_N, dtype=np.float64), (self.m,))]
+        #: compliance in series with each cable (routing, frame), mm/N: k = 1 / (l0 / EA + c)
+        self.compliance = [float(v) for v in np.broadcast_to(
+            np.asarray(series_compliance_mm_per_N, dtype=np.float64), (self.m,))]
+        self.plain = not any(self.compliance)
         self.c = float(damping_N_s_per_mm)
         self.cb = float(body_damping_N_s_per_mm)
         self.radius = float(pulley_radius_mm)
@@ -123,6 +128,7 @@ class CableForces:
         self.l0 = [0.0] * self.m
         self.l0_rate = [0.0] * self.m
         self.tensions = [0.0] * self.m
+        self.spring = [0.0] * self.m
         self.slack = [True] * self.m
 
     # -- geometry --------------------------------------------------------------------------
@@ -165,6 +171,10 @@ class CableForces:
             tl.append(t)
         return lam, ux, uy, tl
 
+    def spring_tension(self, i: int) -> float:
+        """The spring part of cable i's tension at the last evaluated state (no damping), N."""
+        return self.spring[i]
+
     # -- the velocity function ---------------------------------------------------------------
     def __call__(self, body: pymunk.Body, gravity, damping: float, dt: float) -> None:
         p = body.position
@@ -175,6 +185,7 @@ class CableForces:
         fy = -self.cb * vy
         c = self.c
         tens = self.tensions
+        spring = self.spring
         slack = self.slack
         for i in range(self.m):
             l0 = self.l0[i]
@@ -183,14 +194,18 @@ class CableForces:
                 rate = -(ux[i] * vx + uy[i] * vy)  # d lambda / dt = -u . v
                 if self.stretch_rate:
                     rate -= self.l0_rate[i]
-                T = self.EA[i] / l0 * stretch + c * rate
+                k = self.EA[i] / l0 if self.plain else 1.0 / (l0 / self.EA[i] + self.compliance[i])
+                Ts = k * stretch
+                T = Ts + c * rate
                 T = max(T, 0.0)
                 fx += T * ux[i]
                 fy += T * uy[i]
                 tens[i] = T
+                spring[i] = Ts
                 slack[i] = False
             else:
                 tens[i] = 0.0
+                spring[i] = 0.0
                 slack[i] = True
         body.force = (fx * N_TO_PYMUNK, fy * N_TO_PYMUNK)
         pymunk.Body.update_velocity(body, gravity, damping, dt)
@@ -204,7 +219,8 @@ class CableForces:
         EA = np.asarray(self.EA)
         stretch = lam - l0
         taut = stretch > 0.0
-        k = np.where(taut, EA / l0, 0.0)
+        kc = EA / l0 if self.plain else 1.0 / (l0 / EA + np.asarray(self.compliance))
+        k = np.where(taut, kc, 0.0)
         T = k * np.maximum(stretch, 0.0)
         u = np.stack([ux, uy], axis=1)
         F = T @ u
@@ -293,6 +309,7 @@ class DynamicSimulator:
         self.space.gravity = (0.0, -GRAVITY_MM_S2 if gravity else 0.0)
         self.space.damping = 1.0
         self.body = pymunk.Body(self.mass_kg, float("inf"))
+        compliance = getattr(truth, "series_compliance_mm_per_N", 0.0)
         self.forces = CableForces(
             anchors,
             self.EA_N,
@@ -300,7 +317,17 @@ class DynamicSimulator:
             body_damping_N_s_per_mm,
             radius,
             damping_rate,
+            compliance,
         )
+        tr = getattr(truth, "transmission", None)
+        #: the drive transmission (scalar lists), None when ideal (l0 = c + dl + delta exactly)
+        self._tr = None if tr is None or tr.ideal else tr.as_lists(m)
+        creep = getattr(truth, "creep", None)
+        #: creep (Kelvin-Voigt unit of the standard linear solid), None when off
+        self._creep_law = creep
+        self._creep_decay = 1.0 if creep is None else math.exp(-self.dt_s / creep.time_s)
+        self._creep_ratio = 0.0 if creep is None else float(creep.ratio)
+        self._creep = [0.0] * m
         self.body.velocity_func = self.forces
         self.space.add(self.body)
         self._b = self.half_width_mm.tolist()
@@ -323,8 +350,10 @@ class DynamicSimulator:
         velocity_mm_s: Any = (0.0, 0.0),
         friction_state: Any = None,
         command_mm: Any = None,
+        creep_mm: Any = None,
     ) -> None:
-        """Place the body at ``position_mm`` with ``velocity_mm_s``; set the pulley friction.
+        """Place the body at ``position_mm`` with ``velocity_mm_s``; set the pulley friction
+        and (with creep) the cables' creep extensions ``creep_mm`` (m,) (default: unchanged).
 
         ``friction_state``: None (delta = 0), a :class:`cdpm_env.model.friction.PlayState`, a mapping
         with ``delta_mm`` and ``last_command_mm``, a ``(delta, last_command)`` pair, or a bare
@@ -337,6 +366,8 @@ class DynamicSimulator:
         self.body.position = (float(p[0]), float(p[1]))
         self.body.velocity = (float(v[0]), float(v[1]))
         self.body.force = (0.0, 0.0)
+        if creep_mm is not None:
+            self._creep = np.broadcast_to(np.asarray(creep_mm, dtype=np.float64), (self.m,)).tolist()
         delta, last = _parse_friction_state(friction_state, self.m)
         self._delta = delta
         self._last = last  # last command seen by the play operator (None: none yet)
@@ -373,6 +404,11 @@ class DynamicSimulator:
         return np.array(self.forces.l0)
 
     @property
+    def creep_mm(self) -> np.ndarray:
+        """The cables' creep extensions (m,), mm."""
+        return np.array(self._creep)
+
+    @property
     def friction_state(self):
         """The pulley state as a :class:`cdpm_env.model.friction.PlayState` (delta_mm, last_command_mm;
         the last command is NaN before the first command), accepted back by :meth:`reset`."""
@@ -391,7 +427,11 @@ class DynamicSimulator:
         _play_step(self._delta, self._last, c, self._b)
         f = self.forces
         old = f.l0
-        new = [c[i] + self._dl[i] + self._delta[i] for i in range(self.m)]
+        g = c if self._tr is None else self._paid_out(c)
+        if self._creep_law is None:
+            new = [g[i] + self._dl[i] + self._delta[i] for i in range(self.m)]
+        else:
+            new = [g[i] + self._dl[i] + self._delta[i] + self._creep[i] for i in range(self.m)]
         if continuous:
             inv = 1.0 / self.dt_s
             f.l0_rate = [(new[i] - old[i]) * inv for i in range(self.m)]
@@ -400,6 +440,35 @@ class DynamicSimulator:
         f.l0 = new
         self._command = list(c)
 
+    def _paid_out(self, c: list) -> list:
+        """The transmission g(c) of :mod:`cdpm_env.model.transmission`, per cable (scalars)."""
+        scale, ref, ecc, phase, circ = self._tr
+        out = []
+        for i in range(self.m):
+            s = c[i] - ref[i]
+            v = c[i] + scale[i] * s
+            if ecc[i] != 0.0:
+                v += ecc[i] * (math.sin(2.0 * math.pi * s / circ + phase[i]) - math.sin(phase[i]))
+            out.append(v)
+        return out
+
+    def _creep_step(self) -> None:
+        """Advance the creep extensions over one substep with the substep's spring tensions
+        (exact exponential update of :class:`cdpm_env.model.creep.CreepLaw`), and move the free
+        lengths with them."""
+        f = self.forces
+        a = self._creep_decay
+        phi = self._creep_ratio
+        for i in range(self.m):
+            base = f.l0[i] - self._creep[i]
+            if base == math.inf:  # no command yet
+                continue
+            T = f.spring_tension(i)
+            xs = phi * T * base / self.EA_N[i]
+            x = xs + (self._creep[i] - xs) * a
+            f.l0[i] = base + x
+            self._creep[i] = x
+
     def _step(self) -> None:
         """One control substep of ``dt_s``: ``n_inner`` pymunk steps with the command held."""
         if self.n_inner == 1:
@@ -407,6 +476,8 @@ class DynamicSimulator:
         else:
             for _ in range(self.n_inner):
                 self.space.step(self._dt_inner)
+        if self._creep_law is not None:
+            self._creep_step()
         self.substeps += 1
 
     def rest_error_mm(self) -> float:

@@ -51,8 +51,11 @@ class RigResult:
 
     command_mm (n, m) the drive lengths executed; free_length_mm (n, m) the true unstretched
     effector-side lengths l0 = c + dl + delta; position_mm (n, 2) the true attained position;
-    measured_mm (n, 2) position + sensor noise (NaN when ``measure=False``); tensions_N (n, m);
-    slack (n, m) bool; ok (n,) bool; messages: tuple of n strings, "" for rows that are ok.
+    measured_mm (n, 2) position + sensor noise (NaN when ``measure=False`` or where the camera
+    did not detect the target); tensions_N (n, m); slack (n, m) bool; ok (n,) bool; messages:
+    tuple of n strings, "" for rows that are ok; detected (n,) bool: the camera detected the
+    target (False for a dropout and for every row of ``measure=False``), so
+    ``measured_mm[detected]`` is finite; time_s (n,) the rig clock at the end of each move.
     """
 
     command_mm: np.ndarray
@@ -63,6 +66,8 @@ class RigResult:
     slack: np.ndarray
     ok: np.ndarray
     messages: tuple
+    detected: np.ndarray | None = None
+    time_s: np.ndarray | None = None
 
 
 def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
@@ -137,14 +142,32 @@ class Rig:
 
         self._hull = ConvexHull(self.truth.anchors_mm).equations.copy()
         self._half_width = self.truth.friction_half_width_mm
+        self._law = self.truth.cable_law
+        self._creep_law = self.truth.creep
         self.home_command_mm = self.mechanism.home_command_mm
         self.home_command_mm.setflags(write=False)
+        #: the rig's clock, s: every executed command is a move of ``control_period_s`` (the
+        #: quasi-static fidelity) or the simulated time it took (dynamic); never reset
+        self.clock_s = 0.0
+        self._creep = np.zeros(self.m)
+        if self._creep_law is not None:
+            # the cables have hung pretensioned at home long before: creep at its steady state
+            eq, l0 = self._equilibrium(self.home_command_mm[None, :], np.zeros((1, self.m)))
+            self._creep = self._creep_law.steady_mm(eq.tensions_N[0], l0[0])
         self._sim = None
         if fidelity == "dynamic":
             from cdpm_env.sim.dynamics import DynamicSimulator  # lazy: pymunk only when asked for
 
             self._sim = DynamicSimulator(self.truth, self.truth.mass_kg)
+            self._sim.reset(creep_mm=self._creep)
         self.reset()
+
+    @property
+    def creep_mm(self) -> np.ndarray:
+        """The cables' creep extension (m,) now (0 without creep), carried across executes."""
+        if self._sim is not None:
+            return self._sim.creep_mm
+        return self._creep.copy()
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -181,17 +204,40 @@ class Rig:
 
     # -- physics ------------------------------------------------------------------------------
     def _equilibrium(
-        self, commands: np.ndarray, delta: np.ndarray
+        self, commands: np.ndarray, delta: np.ndarray, creep=None, P0=None
     ) -> tuple[statics.Equilibrium, np.ndarray]:
-        """The true equilibrium of ``commands`` with friction shifts ``delta``, and the free
-        lengths l0 = c + dl + delta it was solved for."""
+        """The true equilibrium of ``commands`` with friction shifts ``delta`` (and creep
+        extensions ``creep``, (n, m) or (m,)), and the free lengths l0 = g(c) + dl + delta (+ x)
+        it was solved for."""
         t = self.truth
         l0 = t.free_length_from_command(commands, delta)
+        if creep is not None:
+            l0 = l0 + creep
         if np.any(l0 <= 0):
             row = int(np.argwhere(l0 <= 0)[0, 0])
             raise ValueError(f"commands_mm row {row} gives a non-positive free length")
-        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm,
+                                       P0=P0, law=self._law)
         return eq, l0
+
+    def _quasi_static(self, c: np.ndarray):
+        """Friction, creep and the equilibria of the commands ``c`` in execution order.
+
+        Creep makes each row's free length depend on the tensions of the rows before it; one
+        fixed-point pass resolves it: the equilibria with the creep at the start of the call
+        give the tensions that drive the creep history (:meth:`CreepLaw.history`, one move of
+        ``control_period_s`` per row), then the equilibria are solved again with that history
+        (from the first solution). The error of the pass is the creep change within the call
+        times the relative tension change it causes (below 1e-6 mm for the li2023 rig)."""
+        delta, new_state = play_operator(c, self._half_width, self._play)
+        law = self._creep_law
+        if law is None:
+            eq, l0 = self._equilibrium(c, delta)
+            return eq, l0, new_state, None
+        eq1, l01 = self._equilibrium(c, delta, self._creep)
+        x = law.history(self._creep, eq1.tensions_N, l01 - self._creep, self.control_period_s)
+        eq, l0 = self._equilibrium(c, delta, x, P0=eq1.position_mm)
+        return eq, l0, new_state, x[-1]
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
         try:
@@ -219,17 +265,19 @@ class Rig:
         Every row counts as one measurement when ``measure`` is True."""
         c = self._validate(commands_mm)
         n = c.shape[0]
+        creep = None
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
             what = "forward kinematics did not converge"
+            times = self.clock_s + self.control_period_s * np.arange(1, n + 1)
         elif self._sim is None:
-            delta, new_state = play_operator(c, self._half_width, self._play)
-            eq, l0 = self._equilibrium(c, delta)
+            eq, l0, new_state, creep = self._quasi_static(c)
             P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
             what = "no equilibrium found"
+            times = self.clock_s + self.control_period_s * np.arange(1, n + 1)
         else:
-            P, T, slack, conv, l0, new_state = self._run_dynamic(c)
+            P, T, slack, conv, l0, new_state, times = self._run_dynamic(c)
             what = "did not come to rest"
         inside = self._inside(P)
         all_slack = np.all(slack, axis=1)
@@ -247,13 +295,37 @@ class Rig:
         if self.on_fault == "raise" and not ok.all():
             raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
         self._play = new_state
+        if creep is not None:
+            self._creep = creep
+        if n:
+            self.clock_s = float(times[-1])
         if measure:
-            z = self._noise_rng.standard_normal((n, 2))
-            measured = P + self.truth.noise_sigma_mm * z
+            measured, detected = self._measure(P)
             self.measurements += n
         else:
             measured = np.full((n, 2), np.nan)
-        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages))
+            detected = np.zeros(n, dtype=bool)
+        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times)
+
+    def _measure(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The camera: Gaussian noise, then (only when the sensor has them, so that a plain
+        camera's stream of draws is unchanged) gross errors with probability p_out (an extra
+        N(0, outlier_sigma^2) per axis) and dropouts with probability p_drop (NaN, not detected).
+        Draw order per call: noise (n, 2); then uniform (n,), normal (n, 2), uniform (n,)."""
+        n = P.shape[0]
+        z = self._noise_rng.standard_normal((n, 2))
+        measured = P + self.truth.noise_sigma_mm * z
+        detected = np.ones(n, dtype=bool)
+        sensor = self.scenario.sensor
+        if sensor.faulty:
+            u_out = self._noise_rng.random(n)
+            z_out = self._noise_rng.standard_normal((n, 2))
+            u_drop = self._noise_rng.random(n)
+            gross = u_out < sensor.outlier_probability
+            measured[gross] += sensor.outlier_sigma_mm * z_out[gross]
+            detected = u_drop >= sensor.dropout_probability
+            measured[~detected] = np.nan
+        return measured, detected
 
     def _kinematic(self, c: np.ndarray):
         t = self.truth
@@ -286,11 +358,12 @@ class Rig:
             res = sim.run(c, self.control_period_s, ramp=True)
             conv = np.all(np.isfinite(res.position_mm), axis=1)
         state = sim.friction_state
+        times = self.clock_s + np.cumsum(res.settle_time_s)
         if self.on_fault == "raise":
             inside = self._inside(res.position_mm)
             if not np.all(conv & inside & ~np.all(res.slack, axis=1)):
                 self._sim = saved
-        return res.position_mm, res.tensions_N, res.slack, conv, res.free_length_mm, state
+        return res.position_mm, res.tensions_N, res.slack, conv, res.free_length_mm, state, times
 
     def __repr__(self) -> str:
         return (

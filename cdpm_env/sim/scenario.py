@@ -19,8 +19,24 @@ li2023's)::
     pulley_radius_mm = 0.0           # 0: exit point fixed (Eq. 1)
     drive_segment_mm = 1500.0        # cable between pulley and drive (friction play width); optional
     damping_N_s_per_mm = 0.03        # cable damping, dynamic fidelity only; optional
+    # unmodelled effects, each optional and off (0) by default (docs/physics.md):
+    drive_scale_sigma = 0.0          # drive length-scale error eps ~ N(0, sigma^2)
+    guide_misalignment_sigma_deg = 0.0  # linear drives: cosine error cos(theta) - 1, theta ~ N
+    drum_radius_rel_sigma = 0.0      # winches: R_true / R_design - 1 ~ N(0, sigma^2)
+    drum_eccentricity_mm = 0.0       # winches: periodic error, period = drum circumference
+    routing_length_mm = 0.0          # elastic routing drive -> pulley, in series with the cable
+    frame_stiffness_N_per_mm = 0.0   # exit-point stiffness along the cable (0: rigid frame)
+    creep_ratio = 0.0                # standard-linear-solid creep: delayed / elastic extension
+    creep_time_s = 0.0               # its time constant (> 0 when creep_ratio > 0)
     [sensor]
     noise_sigma_mm = 0.16            # Gaussian measurement noise per axis
+    outlier_probability = 0.0        # optional: gross error with this probability ...
+    outlier_sigma_mm = 0.0           # ... of N(0, sigma^2) per axis
+    dropout_probability = 0.0        # optional: no detection (NaN, detected = False)
+
+``[mechanism]`` also takes the optional design values ``pulley_radius_mm`` (0), ``drive_type``
+("linear" | "winch") and ``drum_radius_mm`` (0; > 0 for a winch). ``[truth] pulley_radius_mm`` is
+the *true* radius and defaults to the design radius.
 
 Unknown keys, missing keys and bad values raise ``ValueError`` naming the key, e.g.
 ``[truth] friction_N must be >= 0, got -1.0``. Every key of DESIGN.md's published schema is
@@ -33,7 +49,11 @@ order (all draws are made even when a sigma is 0, so changing one sigma never sh
 
 1. ``standard_normal((m, 2))`` -> exit-point errors ``anchor_sigma_mm * z``;
 2. ``standard_normal(m)`` -> zero-length errors ``zero_length_sigma_mm * z``;
-3. ``standard_normal(m)`` -> ``EA = cable_EA_N * max(0.05, 1 + EA_rel_sigma * z)``.
+3. ``standard_normal(m)`` -> ``EA = cable_EA_N * max(0.05, 1 + EA_rel_sigma * z)``;
+4. ``standard_normal(m)`` -> drive scale error ``drive_scale_sigma * z``;
+5. ``standard_normal(m)`` -> guide misalignment ``theta = guide_misalignment_sigma_deg * z``;
+6. ``standard_normal(m)`` -> drum radius error ``drum_radius_rel_sigma * z``;
+7. ``uniform(0, 2 pi, m)`` -> drum eccentricity phases.
 """
 
 from __future__ import annotations
@@ -48,8 +68,17 @@ from typing import Any
 import numpy as np
 import tomllib
 
+from cdpm_env.model.cables import LinearElasticLaw
+from cdpm_env.model.creep import CreepLaw
 from cdpm_env.model.friction import half_width_mm
-from cdpm_env.model.mechanism import Mechanism, check_table_keys, weight_of
+from cdpm_env.model.mechanism import (
+    MECHANISM_KEYS,
+    MECHANISM_OPTIONAL,
+    Mechanism,
+    check_table_keys,
+    weight_of,
+)
+from cdpm_env.model.transmission import Transmission
 
 TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
 TRUTH_KEYS = (
@@ -60,12 +89,35 @@ TRUTH_KEYS = (
     "pulley_radius_mm",
     "drive_segment_mm",
     "damping_N_s_per_mm",
+    *("drive_scale_sigma", "guide_misalignment_sigma_deg", "drum_radius_rel_sigma",
+      "drum_eccentricity_mm", "routing_length_mm", "frame_stiffness_N_per_mm", "creep_ratio",
+      "creep_time_s"),
 )
-SENSOR_KEYS = ("noise_sigma_mm",)
+SENSOR_KEYS = ("noise_sigma_mm", "outlier_probability", "outlier_sigma_mm", "dropout_probability")
 EA_REL_SIGMA_MAX = 0.25
 #: Keys beyond DESIGN.md's schema take these defaults when a file leaves them out, so a scenario
-#: written to the published schema loads as it is (the shipped files state every key).
-TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03}
+#: written to the published schema loads as it is (the shipped files state every key). Every
+#: unmodelled effect of docs/physics.md ("Unmodelled effects") is off by default.
+TRUTH_DEFAULTS = {
+    "drive_segment_mm": 1500.0,
+    "damping_N_s_per_mm": 0.03,
+    "drive_scale_sigma": 0.0,
+    "guide_misalignment_sigma_deg": 0.0,
+    "drum_radius_rel_sigma": 0.0,
+    "drum_eccentricity_mm": 0.0,
+    "routing_length_mm": 0.0,
+    "frame_stiffness_N_per_mm": 0.0,
+    "creep_ratio": 0.0,
+    "creep_time_s": 0.0,
+}
+SENSOR_DEFAULTS = {"outlier_probability": 0.0, "outlier_sigma_mm": 0.0, "dropout_probability": 0.0}
+#: Upper bounds that keep each effect a small deviation (the models are first-order in them).
+EFFECT_LIMITS = {
+    "drive_scale_sigma": 0.05,
+    "guide_misalignment_sigma_deg": 20.0,
+    "drum_radius_rel_sigma": 0.05,
+    "creep_ratio": 1.0,
+}
 
 
 def toml_value(v: Any) -> str:
@@ -115,6 +167,14 @@ class TruthSpec:
     pulley_radius_mm: float
     drive_segment_mm: float
     damping_N_s_per_mm: float
+    drive_scale_sigma: float = 0.0
+    guide_misalignment_sigma_deg: float = 0.0
+    drum_radius_rel_sigma: float = 0.0
+    drum_eccentricity_mm: float = 0.0
+    routing_length_mm: float = 0.0
+    frame_stiffness_N_per_mm: float = 0.0
+    creep_ratio: float = 0.0
+    creep_time_s: float = 0.0
 
     def __post_init__(self) -> None:
         vals = _check_table("[truth]", {k: getattr(self, k) for k in TRUTH_KEYS}, TRUTH_KEYS)
@@ -124,12 +184,25 @@ class TruthSpec:
             raise ValueError(
                 f"[truth] EA_rel_sigma must be < {EA_REL_SIGMA_MAX}, got {self.EA_rel_sigma}"
             )
+        for k, limit in EFFECT_LIMITS.items():
+            if getattr(self, k) >= limit:
+                raise ValueError(f"[truth] {k} must be < {limit}, got {getattr(self, k)}")
+        if self.creep_ratio > 0 and self.creep_time_s <= 0:
+            raise ValueError("[truth] creep_time_s must be > 0 when creep_ratio > 0, got "
+                             f"{self.creep_time_s}")
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any]) -> TruthSpec:
         if isinstance(table, Mapping):
             table = {**TRUTH_DEFAULTS, **table}
         return cls(**_check_table("[truth]", table, TRUTH_KEYS))
+
+    @property
+    def effects_on(self) -> tuple[str, ...]:
+        """The unmodelled effects (keys of :data:`TRUTH_DEFAULTS` beyond the published schema)
+        that this truth switches on."""
+        return tuple(k for k in TRUTH_KEYS[7:] if getattr(self, k) != TRUTH_DEFAULTS[k]
+                     and k != "creep_time_s")
 
     def to_mapping(self) -> dict:
         return {k: getattr(self, k) for k in TRUTH_KEYS}
@@ -140,17 +213,36 @@ class SensorSpec:
     """The ``[sensor]`` table."""
 
     noise_sigma_mm: float
+    outlier_probability: float = 0.0
+    outlier_sigma_mm: float = 0.0
+    dropout_probability: float = 0.0
 
     def __post_init__(self) -> None:
-        v = _check_table("[sensor]", {"noise_sigma_mm": self.noise_sigma_mm}, SENSOR_KEYS)
-        object.__setattr__(self, "noise_sigma_mm", v["noise_sigma_mm"])
+        v = _check_table("[sensor]", {k: getattr(self, k) for k in SENSOR_KEYS}, SENSOR_KEYS)
+        for k, x in v.items():
+            object.__setattr__(self, k, x)
+        for k in ("outlier_probability", "dropout_probability"):
+            if v[k] >= 1.0:
+                raise ValueError(f"[sensor] {k} must be < 1, got {v[k]}")
+        if self.outlier_probability > 0 and self.outlier_sigma_mm <= 0:
+            raise ValueError("[sensor] outlier_sigma_mm must be > 0 when outlier_probability > 0")
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any]) -> SensorSpec:
+        if isinstance(table, Mapping):
+            table = {**SENSOR_DEFAULTS, **table}
         return cls(**_check_table("[sensor]", table, SENSOR_KEYS))
 
+    @property
+    def faulty(self) -> bool:
+        """True when the camera has outliers or dropouts (extra random draws per measurement)."""
+        return self.outlier_probability > 0 or self.dropout_probability > 0
+
     def to_mapping(self) -> dict:
-        return {"noise_sigma_mm": self.noise_sigma_mm}
+        """The ``[sensor]`` table (outliers and dropouts only when switched on)."""
+        out = {"noise_sigma_mm": self.noise_sigma_mm}
+        out.update({k: getattr(self, k) for k in SENSOR_DEFAULTS if getattr(self, k) != 0.0})
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,6 +268,15 @@ class Scenario:
             if np.any(d <= self.truth.pulley_radius_mm):
                 raise ValueError("[truth] pulley_radius_mm must be smaller than the anchors' "
                                  "distance to the home pose")
+        drive = self.mechanism.drive_type
+        for key, needs in (("guide_misalignment_sigma_deg", "linear"),
+                           ("drum_radius_rel_sigma", "winch"), ("drum_eccentricity_mm", "winch")):
+            if getattr(self.truth, key) > 0 and drive != needs:
+                raise ValueError(f"[truth] {key} applies to [mechanism] drive_type = '{needs}' "
+                                 f"only, got drive_type = '{drive}'")
+        if self.truth.drum_eccentricity_mm >= self.mechanism.drum_radius_mm > 0:
+            raise ValueError("[truth] drum_eccentricity_mm must be smaller than [mechanism] "
+                             "drum_radius_mm")
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Scenario):
@@ -194,10 +295,15 @@ class Scenario:
         missing = [k for k in ("name", "mechanism", "truth", "sensor") if k not in data]
         if missing:
             raise ValueError(f"{where} is missing key(s) {missing}")
+        mechanism = Mechanism.from_mapping(data["mechanism"])
+        truth = data["truth"]
+        if isinstance(truth, Mapping) and "pulley_radius_mm" not in truth:
+            # the true pulley radius defaults to the design radius (no radius error)
+            truth = {**truth, "pulley_radius_mm": mechanism.pulley_radius_mm}
         return cls(
             name=data["name"],
-            mechanism=Mechanism.from_mapping(data["mechanism"]),
-            truth=TruthSpec.from_mapping(data["truth"]),
+            mechanism=mechanism,
+            truth=TruthSpec.from_mapping(truth),
             sensor=SensorSpec.from_mapping(data["sensor"]),
             description=data.get("description", ""),
         )
@@ -232,13 +338,18 @@ class Scenario:
         for table, changes in tables.items():
             if table not in ("mechanism", "truth", "sensor"):
                 raise ValueError(f"unknown table {table!r}")
+            allowed = {"mechanism": (*MECHANISM_KEYS, *MECHANISM_OPTIONAL), "truth": TRUTH_KEYS,
+                       "sensor": SENSOR_KEYS}[table]
             for k in changes:
-                if k not in d[table]:
+                if k not in allowed:
                     raise ValueError(f"[{table}] has no key {k!r}")
             d[table] = {**d[table], **changes}
         if name is not None:
             d["name"] = name
         return Scenario.from_mapping(d)
+
+
+PER_CABLE_EFFECTS = ("drive_scale", "drive_reference_mm", "drum_eccentricity_mm", "drum_phase_rad")
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,17 +371,57 @@ class RigTruth:
     damping_N_s_per_mm: float
     noise_sigma_mm: float
     mass_kg: float
+    drive_scale: Any = 0.0
+    drive_reference_mm: Any = 0.0
+    drum_eccentricity_mm: Any = 0.0
+    drum_phase_rad: Any = 0.0
+    drum_circumference_mm: float = 0.0
+    routing_length_mm: float = 0.0
+    frame_stiffness_N_per_mm: float = 0.0
+    creep_ratio: float = 0.0
+    creep_time_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for k in ("anchors_mm", "zero_length_mm", "EA_N", "friction_N"):
+        m = np.shape(self.anchors_mm)[0]
+        for k in ("anchors_mm", "zero_length_mm", "EA_N", "friction_N", *PER_CABLE_EFFECTS):
             a = np.array(getattr(self, k), dtype=np.float64)
+            if k in PER_CABLE_EFFECTS:
+                a = np.broadcast_to(a, (m,)).copy()
             a.setflags(write=False)
             object.__setattr__(self, k, a)
-        m = self.anchors_mm.shape[0]
         if self.anchors_mm.shape != (m, 2) or any(
             getattr(self, k).shape != (m,) for k in ("zero_length_mm", "EA_N", "friction_N")
         ):
             raise ValueError("RigTruth arrays must be (m, 2), (m,), (m,), (m,)")
+
+    @property
+    def transmission(self) -> Transmission:
+        """The drives' length law (:mod:`cdpm_env.model.transmission`)."""
+        return Transmission(self.drive_scale, self.drive_reference_mm, self.drum_eccentricity_mm,
+                            self.drum_phase_rad, self.drum_circumference_mm)
+
+    @property
+    def series_compliance_mm_per_N(self) -> np.ndarray:
+        """(m,) compliance in series with the effector-side cable: the elastic routing
+        ``L_r / EA_i`` plus the frame ``1 / k_frame`` (docs/physics.md)."""
+        c = self.routing_length_mm / self.EA_N
+        if self.frame_stiffness_N_per_mm > 0:
+            c = c + 1.0 / self.frame_stiffness_N_per_mm
+        return c
+
+    @property
+    def cable_law(self) -> LinearElasticLaw:
+        """The cables' tension law (:class:`cdpm_env.model.cables.LinearElasticLaw`)."""
+        if self.routing_length_mm == 0 and self.frame_stiffness_N_per_mm == 0:
+            return LinearElasticLaw()
+        return LinearElasticLaw(self.series_compliance_mm_per_N)
+
+    @property
+    def creep(self) -> CreepLaw | None:
+        """The cables' creep law, or None when creep is off."""
+        if self.creep_ratio == 0:
+            return None
+        return CreepLaw(self.creep_ratio, self.creep_time_s, self.EA_N)
 
     @property
     def m(self) -> int:
@@ -286,8 +437,13 @@ class RigTruth:
         return half_width_mm(self.friction_N, self.drive_segment_mm, self.EA_N)
 
     def free_length_from_command(self, commands_mm: np.ndarray, delta_mm=0.0) -> np.ndarray:
-        """l0 = c + dl + delta (the contract's law)."""
-        return np.asarray(commands_mm, dtype=np.float64) + self.zero_length_mm + delta_mm
+        """l0 = g(c) + dl + delta: the contract's law, with the drive transmission g of
+        :mod:`cdpm_env.model.transmission` (g(c) = c exactly when it is ideal)."""
+        c = np.asarray(commands_mm, dtype=np.float64)
+        tr = self.transmission
+        if not tr.ideal:
+            c = tr.paid_out_mm(c)
+        return c + self.zero_length_mm + delta_mm
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, RigTruth):
@@ -309,6 +465,24 @@ def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
     z_anchor = rng.standard_normal((m, 2))
     z_zero = rng.standard_normal(m)
     z_ea = rng.standard_normal(m)
+    # the drive transmission (draws 4-7, made always, after the published three)
+    z_scale = rng.standard_normal(m)
+    z_guide = rng.standard_normal(m)
+    z_drum = rng.standard_normal(m)
+    phase = rng.uniform(0.0, 2.0 * np.pi, m)
+    scale = spec.drive_scale_sigma * z_scale
+    if spec.guide_misalignment_sigma_deg > 0:  # cosine error of a misaligned guide, <= 0
+        scale = scale + (np.cos(np.deg2rad(spec.guide_misalignment_sigma_deg * z_guide)) - 1.0)
+    scale = scale + spec.drum_radius_rel_sigma * z_drum  # R_true / R_design - 1
+    effects = {}
+    if np.any(scale != 0) or spec.drum_eccentricity_mm > 0:
+        effects = {
+            "drive_scale": scale,
+            "drive_reference_mm": mech.home_command_mm,
+            "drum_eccentricity_mm": np.full(m, spec.drum_eccentricity_mm),
+            "drum_phase_rad": phase,
+            "drum_circumference_mm": mech.drum_circumference_mm,
+        }
     return RigTruth(
         anchors_mm=mech.anchors_mm + spec.anchor_sigma_mm * z_anchor,
         zero_length_mm=spec.zero_length_sigma_mm * z_zero,
@@ -319,6 +493,11 @@ def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
         damping_N_s_per_mm=spec.damping_N_s_per_mm,
         noise_sigma_mm=scenario.sensor.noise_sigma_mm,
         mass_kg=mech.mass_kg,
+        routing_length_mm=spec.routing_length_mm,
+        frame_stiffness_N_per_mm=spec.frame_stiffness_N_per_mm,
+        creep_ratio=spec.creep_ratio,
+        creep_time_s=spec.creep_time_s,
+        **effects,
     )
 
 

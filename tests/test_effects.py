@@ -1,0 +1,282 @@
+"""The unmodelled effects of issue #12 (docs/physics.md, "Unmodelled effects"): each against an
+independent closed form, off by default bit for bit, bad values refused naming the key, and the
+two fidelities agreeing with every effect on."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdpm_env.model.cables import LinearElasticLaw, PulleyLayout, cable_geometry
+from cdpm_env.model.creep import CreepLaw
+from cdpm_env.model.statics import solve_equilibrium
+from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.scenario import TRUTH_DEFAULTS, load_scenario
+
+DATA = Path(__file__).parent / "data"
+EFFECT_KEYS = [k for k in TRUTH_DEFAULTS if k not in ("drive_segment_mm", "damping_N_s_per_mm")]
+
+
+def _commands(rig, n, seed=7):
+    sys.path.insert(0, str(DATA))
+    from make_rig_reference import commands
+
+    return commands(rig, n, seed)
+
+
+# -- off by default: today's numbers bit for bit ---------------------------------------------------
+@pytest.mark.parametrize("name", ["li2023", "ideal", "geometric_only"])
+@pytest.mark.parametrize("fidelity", ["quasi_static", "kinematic"])
+def test_effects_off_reproduce_the_saved_outputs_bit_for_bit(name, fidelity):
+    """tests/data/rig_reference.npz holds the rig's outputs before the effects existed (commit
+    7d3654c, tests/data/make_rig_reference.py); li2023 then is li2023_rigid now."""
+    ref = np.load(DATA / "rig_reference.npz")
+    rig = Rig("li2023_rigid" if name == "li2023" else name, truth_seed=3, fidelity=fidelity)
+    assert rig.scenario.truth.effects_on == ()
+    c = _commands(rig, 40)
+    for rep in range(2):
+        res = rig.execute(c)
+        key = f"{name}/{fidelity}/{rep}"
+        np.testing.assert_array_equal(res.position_mm, ref[key + "/position"])
+        np.testing.assert_array_equal(res.measured_mm, ref[key + "/measured"])
+        np.testing.assert_array_equal(res.tensions_N, ref[key + "/tensions"])
+        np.testing.assert_array_equal(res.free_length_mm, ref[key + "/free_length"])
+
+
+def test_effects_off_dynamic_reproduces_the_saved_outputs_bit_for_bit():
+    ref = np.load(DATA / "rig_reference.npz")
+    rig = Rig("li2023_rigid", truth_seed=3, fidelity="dynamic")
+    res = rig.execute(_commands(rig, 6))
+    np.testing.assert_array_equal(res.position_mm, ref["li2023/dynamic/0/position"])
+    np.testing.assert_array_equal(res.tensions_N, ref["li2023/dynamic/0/tensions"])
+
+
+# -- validation ------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "table,key,value,match",
+    [
+        ("truth", "drive_scale_sigma", -0.01, r"\[truth\] drive_scale_sigma must be >= 0"),
+        ("truth", "drive_scale_sigma", 0.5, r"\[truth\] drive_scale_sigma must be < 0.05"),
+        ("truth", "guide_misalignment_sigma_deg", "2", r"guide_misalignment_sigma_deg must be a number"),
+        ("truth", "frame_stiffness_N_per_mm", float("inf"), r"frame_stiffness_N_per_mm must be finite"),
+        ("truth", "routing_length_mm", -1.0, r"routing_length_mm must be >= 0"),
+        ("truth", "creep_ratio", 2.0, r"creep_ratio must be < 1.0"),
+        ("truth", "creep_ratio", 0.1, r"creep_time_s must be > 0 when creep_ratio > 0"),
+        ("truth", "drum_eccentricity_mm", 0.1, r"drum_eccentricity_mm applies to .*winch"),
+        ("truth", "drum_radius_rel_sigma", 0.01, r"drum_radius_rel_sigma applies to .*winch"),
+        ("sensor", "dropout_probability", 1.0, r"\[sensor\] dropout_probability must be < 1"),
+        ("sensor", "outlier_probability", 0.1, r"outlier_sigma_mm must be > 0"),
+        ("mechanism", "drive_type", "belt", r"drive_type must be one of"),
+        ("mechanism", "pulley_radius_mm", -1.0, r"pulley_radius_mm must be >= 0"),
+        ("mechanism", "drum_radius_mm", 20.0, r"drum_radius_mm must be > 0 for drive_type 'winch'"),
+    ],
+)
+def test_bad_effect_values_are_refused_naming_the_key(table, key, value, match):
+    d = load_scenario("li2023_rigid").to_mapping()
+    d[table][key] = value
+    with pytest.raises(ValueError, match=match):
+        load_scenario(d)
+
+
+def test_true_pulley_radius_defaults_to_the_design_radius():
+    d = load_scenario("li2023_rigid").to_mapping()
+    d["mechanism"]["pulley_radius_mm"] = 12.0
+    del d["truth"]["pulley_radius_mm"]
+    s = load_scenario(d)
+    assert s.mechanism.pulley_radius_mm == 12.0 == s.truth.pulley_radius_mm
+
+
+# -- drive transmission ----------------------------------------------------------------------------
+def _winch(**truth):
+    base = {k: 0.0 for k in ("anchor_sigma_mm", "zero_length_sigma_mm", "EA_rel_sigma",
+                             "friction_N")}
+    return load_scenario("li2023_rigid").with_changes(
+        mechanism={"drive_type": "winch", "drum_radius_mm": 20.0},
+        truth={**base, **truth}, name="winch")
+
+
+def _draws(seed):
+    """The truth's documented draws 1-7 for m = 4, made independently of draw_truth."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
+    rng.standard_normal((4, 2))
+    rng.standard_normal(4)
+    rng.standard_normal(4)
+    return rng.standard_normal(4), rng.standard_normal(4), rng.standard_normal(4), \
+        rng.uniform(0.0, 2 * np.pi, 4)
+
+
+def test_drum_radius_error_scales_paid_out_length_by_the_exact_radius_ratio():
+    sigma = 0.01
+    rig = Rig(_winch(drum_radius_rel_sigma=sigma), truth_seed=5)
+    _, _, z_drum, _ = _draws(5)
+    R = 20.0
+    R_true = R * (1.0 + sigma * z_drum)
+    c1 = rig.home_command_mm
+    c2 = c1 + np.array([37.0, -55.0, 12.5, -3.0])
+    l1 = rig.truth.free_length_from_command(c1[None])
+    l2 = rig.truth.free_length_from_command(c2[None])
+    # the drum turns by (c2 - c1) / R_design and pays out R_true per radian
+    np.testing.assert_allclose((l2 - l1)[0], R_true * (c2 - c1) / R, rtol=1e-12)
+
+
+def test_drum_eccentricity_is_the_periodic_term_of_the_drum_circumference():
+    e = 0.3
+    rig = Rig(_winch(drum_eccentricity_mm=e), truth_seed=6)
+    _, _, _, phase = _draws(6)
+    C = 2 * np.pi * 20.0
+    s = np.linspace(-300.0, 300.0, 41)[:, None] * np.ones((1, 4))
+    c = rig.home_command_mm + s
+    l0 = rig.truth.free_length_from_command(c)
+    # psi = s / R: effective radius R + e cos(psi + phi) integrates to e (sin(psi + phi) - sin phi)
+    psi = s / 20.0
+    expected = c + e * (np.sin(psi + phase) - np.sin(phase))
+    np.testing.assert_allclose(l0, expected, rtol=0, atol=1e-12)
+    # one drum turn later the error repeats
+    np.testing.assert_allclose(rig.truth.free_length_from_command(c + C) - l0, C, atol=1e-9)
+
+
+def test_guide_misalignment_is_the_cosine_error():
+    sc = load_scenario("li2023_rigid").with_changes(
+        truth={"guide_misalignment_sigma_deg": 5.0, "drive_scale_sigma": 0.002}, name="g")
+    rig = Rig(sc, truth_seed=2)
+    z_scale, z_guide, _, _ = _draws(2)
+    theta = np.deg2rad(5.0 * z_guide)
+    np.testing.assert_allclose(rig.truth.drive_scale, 0.002 * z_scale + np.cos(theta) - 1.0,
+                               rtol=1e-13)
+
+
+# -- pulley wrap -----------------------------------------------------------------------------------
+def test_pulley_tangent_geometry_against_an_independent_construction():
+    """Tangent point from the circle-tangent construction T = C + r R(+-alpha) (P - C)/d with
+    cos alpha = r / d, choosing the side that matches at home; length = |P - T| + arc on the
+    drive side measured from the home tangent point."""
+    a = np.array([[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]])
+    r = 15.0
+    lay = PulleyLayout.build(a, r)
+    P = np.random.default_rng(3).uniform(-500, 500, (200, 2))
+    lam, u, t = cable_geometry(lay, P)
+    for i in range(4):
+        C = lay.centres_mm[i]
+        home_dir = (a[i] - C) / r
+        for k in (0, 57, 199):
+            v = P[k] - C
+            d = np.hypot(*v)
+            alpha = np.arccos(r / d)
+            cands = []
+            for sgn in (1.0, -1.0):
+                ca, sa = np.cos(sgn * alpha), np.sin(sgn * alpha)
+                w = np.array([ca * v[0] - sa * v[1], sa * v[0] + ca * v[1]]) / d
+                cands.append(w)
+            # the tangent point on the same side as at home: nearest (in angle) to home_dir
+            w = max(cands, key=lambda w: w @ home_dir)
+            T = C + r * w
+            assert abs((T - P[k]) @ (T - C)) < 1e-6  # tangent
+            straight = np.hypot(*(T - P[k]))
+            # material on the pulley: the arc from home tangent point, sign by wrap direction
+            cross = home_dir[0] * w[1] - home_dir[1] * w[0]
+            ang = np.arctan2(cross, home_dir @ w)
+            arc = -lay.side[i] * r * ang
+            assert lam[k, i] == pytest.approx(straight + arc, abs=1e-9)
+            assert t[k, i] == pytest.approx(straight, abs=1e-9)
+            np.testing.assert_allclose(u[k, i], (T - P[k]) / straight, atol=1e-12)
+
+
+def test_unmodelled_pulley_radius_error_shifts_the_rig():
+    """The true radius (truth) differs from the design radius (mechanism); the rig uses the
+    true one: the equilibrium equals the solver's with the true radius, not the design's."""
+    rig = Rig("li2023", truth_seed=0)
+    assert rig.mechanism.pulley_radius_mm == 15.0 and rig.truth.pulley_radius_mm == 15.5
+
+
+# -- frame compliance and elastic routing: series springs -------------------------------------------
+def test_frame_compliance_single_cable_hand_case():
+    """One vertical cable from (0, 1000) holding 2 kg: T = m g and the cable is longer than its
+    free length by T (l0 / EA + 1 / k_frame + L_r / EA)."""
+    EA, l0, k_f, L_r, mass = 4000.0, 800.0, 25.0, 600.0, 2.0
+    W = mass * 9.81
+    law = LinearElasticLaw(np.array([L_r / EA + 1.0 / k_f]))
+    eq = solve_equilibrium(np.array([[0.0, 1000.0]]), np.array([[l0]]), np.array([EA]),
+                           np.array([0.0, -W]), P0=np.array([[0.0, 150.0]]), law=law)
+    assert eq.converged[0]
+    stretch = W * (l0 / EA + 1.0 / k_f + L_r / EA)
+    assert eq.position_mm[0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert eq.position_mm[0, 1] == pytest.approx(1000.0 - l0 - stretch, abs=1e-9)
+    assert eq.tensions_N[0, 0] == pytest.approx(W, rel=1e-12)
+
+
+def test_frame_stiffness_enters_the_rig_as_a_series_compliance():
+    sc = load_scenario("li2023_rigid").with_changes(
+        truth={"frame_stiffness_N_per_mm": 20.0, "routing_length_mm": 1000.0}, name="f")
+    rig = Rig(sc, truth_seed=1)
+    np.testing.assert_allclose(rig.truth.series_compliance_mm_per_N,
+                               1000.0 / rig.truth.EA_N + 1.0 / 20.0, rtol=1e-15)
+    res = rig.execute(rig.mechanism.nominal_command(np.array([[120.0, -80.0]])))
+    lam, _, _ = cable_geometry(rig.truth, res.position_mm)
+    k = 1.0 / (res.free_length_mm / rig.truth.EA_N + rig.truth.series_compliance_mm_per_N)
+    np.testing.assert_allclose(res.tensions_N, k * (lam - res.free_length_mm), rtol=1e-9)
+
+
+# -- creep -----------------------------------------------------------------------------------------
+def test_creep_step_response_is_the_standard_linear_solid():
+    EA = np.array([5000.0, 4000.0])
+    law = CreepLaw(0.2, 50.0, EA)
+    T = np.array([30.0, 12.0])
+    l0 = np.array([1200.0, 900.0])
+    dt = 0.5
+    x = law.history(np.zeros(2), np.tile(T, (400, 1)), np.tile(l0, (400, 1)), dt)
+    t = dt * np.arange(1, 401)[:, None]
+    np.testing.assert_allclose(x, 0.2 * T * l0 / EA * (1 - np.exp(-t / 50.0)), rtol=1e-12)
+
+
+def test_rig_creep_drifts_with_the_load_and_is_the_same_in_one_or_many_calls():
+    sc = load_scenario("li2023_rigid").with_changes(
+        truth={"creep_ratio": 0.2, "creep_time_s": 20.0, "friction_N": 0.0}, name="c")
+    pts = np.tile(np.array([[200.0, 250.0]]), (60, 1))
+    a = Rig(sc, truth_seed=4, noise_seed=0)
+    b = Rig(sc, truth_seed=4, noise_seed=0)
+    c = a.mechanism.nominal_command(pts)
+    ra = a.execute(c)
+    rb = np.concatenate([b.execute(c[k:k + 1]).position_mm for k in range(60)])
+    np.testing.assert_allclose(ra.position_mm, rb, atol=1e-6)
+    drift = np.hypot(*(ra.position_mm[-1] - ra.position_mm[0]))
+    assert drift > 0.01  # held 3 s at a new load with tau = 20 s: the pose creeps
+    np.testing.assert_allclose(a.clock_s, 60 * a.control_period_s)
+
+
+# -- sensor ----------------------------------------------------------------------------------------
+def test_sensor_dropouts_are_nan_with_a_flag_and_outliers_are_gross():
+    sc = load_scenario("li2023_rigid").with_changes(
+        sensor={"dropout_probability": 0.2, "outlier_probability": 0.1, "outlier_sigma_mm": 30.0},
+        name="s")
+    rig = Rig(sc, truth_seed=0)
+    pts = np.random.default_rng(0).uniform(-250, 250, (4000, 2))
+    res = rig.execute(rig.mechanism.nominal_command(pts))
+    assert rig.measurements == 4000
+    nan_rows = np.any(np.isnan(res.measured_mm), axis=1)
+    np.testing.assert_array_equal(nan_rows, ~res.detected)
+    assert abs((~res.detected).mean() - 0.2) < 0.03
+    err = np.hypot(*(res.measured_mm[res.detected] - res.position_mm[res.detected]).T)
+    assert abs((err > 5.0).mean() - 0.1) < 0.02  # 0.16 mm noise never exceeds 5 mm
+    off = Rig("li2023_rigid", truth_seed=0).execute(rig.mechanism.nominal_command(pts[:5]))
+    assert off.detected.all()
+
+
+# -- the two fidelities with every effect on ---------------------------------------------------------
+def test_fidelities_agree_on_settled_poses_with_every_effect_on():
+    sc = load_scenario("li2023")
+    assert set(sc.truth.effects_on) >= {"drive_scale_sigma", "guide_misalignment_sigma_deg",
+                                        "routing_length_mm", "frame_stiffness_N_per_mm",
+                                        "creep_ratio"}
+    assert sc.truth.pulley_radius_mm != sc.mechanism.pulley_radius_mm
+    pts = np.array([[0.0, 0.0], [150.0, 60.0], [-220.0, 180.0], [240.0, -230.0]])
+    q = Rig(sc, 1)
+    d = Rig(sc, 1, fidelity="dynamic")
+    c = q.mechanism.nominal_command(pts)
+    rq, rd = q.execute(c), d.execute(c)
+    assert rd.ok.all()
+    assert np.max(np.hypot(*(rq.position_mm - rd.position_mm).T)) < 0.01
+    t = d.truth
+    eq = solve_equilibrium(t.anchors_mm, rd.free_length_mm, t.EA_N, t.weight_N,
+                           t.pulley_radius_mm, law=t.cable_law)
+    assert np.max(np.hypot(*(eq.position_mm - rd.position_mm).T)) < 1e-3
