@@ -43,11 +43,20 @@ def commands(P: np.ndarray) -> np.ndarray:
     return mech.command_from_geometric(L)
 
 
-def bench_circle(repeats: int, radius_mm: float = 0.0) -> dict:
+def effects_truth():
+    """The hidden truth of the shipped li2023 rig, seed 0: every unmodelled effect of
+    docs/physics.md on (drive scale and cosine error, pulley wrap, routing, frame, creep)."""
+    from cdpm_env.sim.rig import Rig
+
+    return Rig("li2023", truth_seed=0).truth
+
+
+def bench_circle(repeats: int, radius_mm: float = 0.0, effects: bool = False) -> dict:
     t = np.arange(51) * 0.05
     P = np.column_stack([200 * np.sin(0.8 * np.pi * t), 200 * np.cos(0.8 * np.pi * t)])
     c = commands(P)
-    sim = DynamicSimulator(truth(radius_mm=radius_mm), li2023().mass_kg)
+    tr = effects_truth() if effects else truth(radius_mm=radius_mm)
+    sim = DynamicSimulator(tr, li2023().mass_kg)
     walls = []
     for _ in range(repeats):
         sim.reset(position_mm=P[0], command_mm=c[0])
@@ -59,6 +68,7 @@ def bench_circle(repeats: int, radius_mm: float = 0.0) -> dict:
     err = np.hypot(*(res.position_mm - P).T)
     return {
         "radius_mm": radius_mm,
+        "effects": effects,
         "wall_best_s": best,
         "wall_median_s": med,
         "x_real_time_best": sim_s / best,
@@ -92,10 +102,11 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
-    for r in (0.0, 20.0):
-        out = bench_circle(args.repeats, r)
+    for r, eff in ((0.0, False), (20.0, False), (0.0, True)):
+        out = bench_circle(args.repeats, r, eff)
+        label = "li2023, every effect on" if eff else f"pulley radius {r:g} mm"
         print(
-            f"circle 2.55 s, pulley radius {r:g} mm: best {out['wall_best_s'] * 1e3:.1f} ms, "
+            f"circle 2.55 s, {label}: best {out['wall_best_s'] * 1e3:.1f} ms, "
             f"median {out['wall_median_s'] * 1e3:.1f} ms -> {out['x_real_time_median']:.0f}x real "
             f"time (best {out['x_real_time_best']:.0f}x), {out['substeps_per_s'] / 1e3:.0f} k "
             f"substeps/s; max tracking error {out['circle_error_max_mm']:.2f} mm"

@@ -80,6 +80,49 @@ def run(n: int = 200_000, n_scipy: int = 300, repeats: int = 3) -> dict:
     return out
 
 
+def run_effects(n: int = 200_000, repeats: int = 3) -> dict:
+    """The same kind of workload on the shipped li2023 rig (seed 0) with every unmodelled effect
+    on: equilibria of the solver with the true pulley radius and the series law (routing,
+    frame), the same free lengths with the plain law and radius 0 in the same run (for the
+    ratio), and the rig's whole ``execute`` (drive transmission, friction play, creep: two
+    equilibrium passes per row) in rows per second."""
+    from cdpm_env.sim.rig import Rig
+
+    rig = Rig("li2023", truth_seed=0)
+    t = rig.truth
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-600, 600, n), rng.uniform(-900, 900, n)])
+    c = rig.mechanism.nominal_command(P)
+    l0 = t.free_length_from_command(c)
+    law = t.cable_law
+
+    def best_of(f):
+        f()  # warm up
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = f()
+            times.append(time.perf_counter() - t0)
+        return min(times), out
+
+    t_eff, eq = best_of(lambda: solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N,
+                                                  t.pulley_radius_mm, law=law))
+    t_plain, _ = best_of(lambda: solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N))
+    inside = rig.mechanism.contains(P, margin_mm=50.0)
+    rows = c[inside][: n // 4]
+    t_rig, _ = best_of(lambda: rig.execute(rows, measure=False))
+    return {
+        "n": n,
+        "effects_eq_per_s": n / t_eff,
+        "plain_eq_per_s": n / t_plain,
+        "effects_over_plain": t_plain / t_eff,
+        "effects_converged_fraction": float(eq.converged.mean()),
+        "effects_max_iterations": int(eq.iterations),
+        "rig_rows": int(rows.shape[0]),
+        "rig_execute_rows_per_s": rows.shape[0] / t_rig,
+    }
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=200_000)
@@ -93,6 +136,13 @@ def main(argv=None) -> None:
     print(f"scipy root loop  : {r['scipy_root_eq_per_s']:12.0f} equilibria/s")
     print(f"ratio            : {r['ratio']:12.0f} x")
     print(f"max |P_scipy - P|: {r['scipy_max_position_difference_mm']:.2e} mm")
+    e = run_effects(args.n, args.repeats)
+    print(f"li2023, every effect: {e['effects_eq_per_s']:12.0f} equilibria/s (converged "
+          f"{e['effects_converged_fraction']:.4f}, <= {e['effects_max_iterations']} iterations); "
+          f"plain law, same free lengths: {e['plain_eq_per_s']:.0f}/s; ratio "
+          f"{e['effects_over_plain']:.2f}")
+    print(f"li2023 rig.execute with every effect: {e['rig_execute_rows_per_s']:12.0f} rows/s "
+          f"({e['rig_rows']} rows: transmission, friction play, creep with two passes)")
 
 
 if __name__ == "__main__":

@@ -13,12 +13,20 @@ figures are the medians over the seeds of:
 - Section 4.3-4.4, the ISO 9283 line P2P3: AT_p before (5.949 mm), after ISSA (2.625 mm), after
   grid-IDW (1.791 / 1.569 / 1.548 mm).
 
-Free parameters (``--free``; default): the exit-point and zero-length error sigmas (they set the uncompensated error),
-the nominal cable stiffness EA (it sets the elastic error the rigid model cannot absorb) and the
-pulley friction (it sets the direction-dependent error no direction-blind method can remove). The
-sensor noise is the paper's (sigma 0.16 mm per axis: mean radial error 0.2 mm, Section 4.1) and is
-not fitted. The objective is the sum of squared log ratios ours / paper, minimised by Nelder-Mead
-on log parameters with common random numbers (the same seeds throughout, so it is smooth).
+Free parameters (``--free``; default): the exit-point and zero-length error sigmas (they set the
+uncompensated error), the pulley friction (the direction-dependent error no direction-blind method
+removes), the linear guides' misalignment (the drives' cosine error) and the frame stiffness at the
+exit points. Each is held inside the range a real rig of this kind allows (:data:`PLAUSIBLE`,
+sources in docs/calibration.md) by a penalty outside it. Fixed at values from their sources: the
+15 mm design / 15.5 mm true pulley radius, the elastic routing (= the 1500 mm drive segment), the
+sensor scale error, the creep law, EA 5000 N with an 11 % spread, and the paper's camera (sigma
+0.16 mm per axis: mean radial error 0.2 mm, Section 4.1). The objective is the sum of squared log
+ratios ours / paper of the population medians over ``--seeds`` rigs, minimised by Nelder-Mead on
+log parameters with common random numbers (the same seeds throughout, so it is smooth).
+
+``--population N`` evaluates the shipped li2023 on rig seeds 0..N-1 and writes, per figure, the
+median, q10-q90 and the percentile at which the paper's single-rig value falls
+(``docs/calibration.json``, key ``population``; the table in docs/calibration.md).
 """
 
 from __future__ import annotations
@@ -58,12 +66,12 @@ FIGURES = (
     ("atp_idw20", "geometric+idw20", "line", "atp_mm"),
     ("atp_idw10", "geometric+idw10", "line", "atp_mm"),
 )
-#: Figures the shipped li2023 reproduces within +-25 % (median over 10 seeds), and the two it
-#: cannot, with the side they fall on (why: docs/calibration.md). tests/test_compare.py holds
-#: the shipped scenario to this.
-MATCHED = ("static_mean_none", "static_max_none", "static_max_issa", "atp_none", "atp_issa",
-           "atp_idw20", "atp_idw10")
-UNMATCHED = {"static_mean_issa": "below", "atp_idw40": "above"}
+#: Figures whose population median the shipped li2023 holds within +-25 % of the paper (on the
+#: fixed seeds of tests/test_compare.py), and those it cannot, with their side (why:
+#: docs/calibration.md).
+MATCHED = ("static_mean_none", "static_max_none", "static_mean_issa", "static_max_issa", "atp_none",
+           "atp_issa", "atp_idw40", "atp_idw20", "atp_idw10")
+UNMATCHED: dict = {}
 
 ALL_PARAMETERS = {
     "anchor_sigma_mm": "truth",
@@ -71,11 +79,41 @@ ALL_PARAMETERS = {
     "cable_EA_N": "mechanism",
     "friction_N": "truth",
     "EA_rel_sigma": "truth",
-    "pulley_radius_mm": "truth",
+    "guide_misalignment_sigma_deg": "truth",
+    "frame_stiffness_N_per_mm": "truth",
+    "drive_scale_sigma": "truth",
+    "creep_ratio": "truth",
 }
-DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N", "EA_rel_sigma")
-X0 = {"anchor_sigma_mm": 4.0, "zero_length_sigma_mm": 4.0, "cable_EA_N": 4000.0, "friction_N": 4.0,
-      "EA_rel_sigma": 0.1, "pulley_radius_mm": 15.0}
+DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N",
+                "guide_misalignment_sigma_deg", "frame_stiffness_N_per_mm")
+X0 = {"anchor_sigma_mm": 4.0, "zero_length_sigma_mm": 3.0, "cable_EA_N": 5000.0, "friction_N": 3.0,
+      "EA_rel_sigma": 0.1, "guide_misalignment_sigma_deg": 3.0, "frame_stiffness_N_per_mm": 50.0,
+      "drive_scale_sigma": 0.001, "creep_ratio": 0.1}
+#: Physically plausible ranges for this rig (docs/calibration.md gives the source of each); the
+#: fit pays a penalty of 10 log(x / bound)^2 outside them.
+PLAUSIBLE = {
+    "anchor_sigma_mm": (0.5, 8.0),
+    "zero_length_sigma_mm": (0.5, 8.0),
+    "friction_N": (0.5, 5.0),
+    "guide_misalignment_sigma_deg": (0.0, 5.0),
+    "frame_stiffness_N_per_mm": (10.0, 500.0),
+    "EA_rel_sigma": (0.0, 0.2),
+    "drive_scale_sigma": (0.0, 0.003),
+    "creep_ratio": (0.0, 0.3),
+    "cable_EA_N": (2000.0, 20000.0),
+}
+
+
+def penalty(values: dict) -> float:
+    """10 log(x / bound)^2 for every parameter outside its :data:`PLAUSIBLE` range."""
+    out = 0.0
+    for k, v in values.items():
+        lo, hi = PLAUSIBLE[k]
+        if v > hi:
+            out += 10.0 * np.log(v / hi) ** 2
+        elif lo > 0 and v < lo:
+            out += 10.0 * np.log(lo / v) ** 2
+    return float(out)
 
 
 def scenario_with(values: dict, name: str = "li2023"):
@@ -86,8 +124,8 @@ def scenario_with(values: dict, name: str = "li2023"):
     return load_scenario("li2023").with_changes(name=name, **tables)
 
 
-def figures(values: dict, seeds, n_runs: int, workdir: Path) -> dict:
-    """The paper's figures on the scenario ``values`` describes: medians over ``seeds``."""
+def figures_per_seed(values: dict, seeds, n_runs: int, workdir: Path) -> dict:
+    """The paper's figures on the scenario ``values`` describes, per seed: ``{figure: [...]}``."""
     path = workdir / "candidate.toml"
     path.write_text(scenario_with(values, "li2023-candidate").to_toml())
     cells: dict = {}
@@ -101,8 +139,14 @@ def figures(values: dict, seeds, n_runs: int, workdir: Path) -> dict:
                                 n_runs=n_runs)
                 cells[key] = run_cell(spec)
             vals.append(cells[key][field])
-        out[fig] = float(np.median(vals))
+        out[fig] = vals
     return out
+
+
+def figures(values: dict, seeds, n_runs: int, workdir: Path) -> dict:
+    """The paper's figures on the scenario ``values`` describes: medians over ``seeds``."""
+    return {k: float(np.median(v))
+            for k, v in figures_per_seed(values, list(seeds), n_runs, workdir).items()}
 
 
 def loss(figs: dict) -> float:
@@ -118,7 +162,7 @@ def calibrate(seeds, n_runs: int, maxfev: int, x0: dict, free=DEFAULT_FREE) -> d
         def objective(logx):
             values = dict(zip(names, np.exp(logx)))
             f = figures(values, seeds, n_runs, work)
-            value = loss(f)
+            value = loss(f) + penalty(values)
             history.append({"values": values, "figures": f, "loss": value})
             print(f"[{len(history):3d}] loss {value:.4f} "
                   + " ".join(f"{k}={v:.4g}" for k, v in values.items()), flush=True)
@@ -163,9 +207,28 @@ def shipped_figures(seeds, n_runs: int) -> dict:
             "loss": loss(f)}
 
 
+def population(seeds, n_runs: int, values: dict | None = None) -> dict:
+    """Per figure over the rig seeds: median, q10, q90, and the percentile of the paper's value
+    (the share of rigs whose figure is below the paper's, in %)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        per_seed = figures_per_seed(values or {}, seeds, n_runs, Path(tmp))
+    out = {}
+    for k, vals in per_seed.items():
+        v = np.asarray(vals)
+        out[k] = {"median": float(np.median(v)), "q10": float(np.quantile(v, 0.1)),
+                  "q90": float(np.quantile(v, 0.9)),
+                  "paper_percentile": float(100.0 * np.mean(v < PAPER[k])),
+                  "ratio": float(np.median(v) / PAPER[k])}
+    return {"seeds": [int(seeds[0]), int(seeds[-1])], "n_seeds": len(seeds), "n_runs": n_runs,
+            "figures": out}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=24)
+    ap.add_argument("--seed-offset", type=int, default=1000,
+                    help="fit on rig seeds offset..offset+seeds-1 (disjoint from the test's 0-29 "
+                         "and the population table's 0-199 seeds)")
     ap.add_argument("--n-runs", type=int, default=10)
     ap.add_argument("--maxfev", type=int, default=120)
     ap.add_argument("--out", default="docs/calibration.json")
@@ -173,6 +236,9 @@ def main(argv=None) -> int:
                     help="start from fixed first guesses or from the shipped li2023 values")
     ap.add_argument("--shipped-only", action="store_true",
                     help="only re-evaluate the shipped li2023 into the existing --out file")
+    ap.add_argument("--population", type=int, default=0,
+                    help="evaluate the shipped li2023 on this many rig seeds into --out "
+                         "(key 'population') instead of fitting")
     ap.add_argument("--free", default=",".join(DEFAULT_FREE),
                     help=f"parameters to fit, from {sorted(ALL_PARAMETERS)}")
     args = ap.parse_args(argv)
@@ -187,11 +253,21 @@ def main(argv=None) -> int:
         for key, table in ALL_PARAMETERS.items():
             x0[key] = getattr(shipped.mechanism if table == "mechanism" else shipped.truth, key)
         x0 = {k: v if v > 0 else X0[k] for k, v in x0.items()}
+    elif ap_start == "default":
+        pass
+    if args.population:
+        result = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
+        result["population"] = population(list(range(args.population)), args.n_runs)
+        atomic_write(args.out, json.dumps(result, indent=1))
+        print(json.dumps(result["population"], indent=1))
+        return 0
     if args.shipped_only:
         result = json.loads(Path(args.out).read_text())
     else:
-        result = calibrate(range(args.seeds), args.n_runs, args.maxfev, x0, free)
-    result["shipped"] = shipped_figures(range(args.seeds), args.n_runs)
+        fit_seeds = range(args.seed_offset, args.seed_offset + args.seeds)
+        result = calibrate(fit_seeds, args.n_runs, args.maxfev, x0, free)
+    result["shipped"] = shipped_figures(range(args.seed_offset, args.seed_offset + args.seeds),
+                                        args.n_runs)
     atomic_write(args.out, json.dumps(result, indent=1))
     print(json.dumps({k: result[k] for k in ("parameters", "figures", "ratio", "loss")}, indent=1))
     return 0

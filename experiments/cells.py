@@ -170,12 +170,19 @@ def run_cell(spec: CellSpec) -> dict:
 
     measured, true, tensions = evaluate(env, layered, spec.n_runs, policy)
     targets = env.targets_mm
-    bary = measured.mean(axis=0)
+    if np.isnan(measured).any():
+        # camera dropouts (docs/physics.md): the barycentre of each point over the runs that
+        # detected it; a point no run detected makes the cell's figures NaN
+        bary = np.nanmean(measured, axis=0)
+        atp = float(metrics.path_accuracy(targets, bary[None]))
+    else:
+        bary = measured.mean(axis=0)
+        atp = float(metrics.path_accuracy(targets, measured))
     errors = bary - targets
     stats = metrics.error_statistics(errors)
     record = {
         **spec.to_dict(),
-        "atp_mm": float(metrics.path_accuracy(targets, measured)),
+        "atp_mm": atp,
         "atp_true_mm": float(metrics.path_accuracy(targets, true)),
         "rtp_mm": float(metrics.path_repeatability(measured)) if spec.n_runs > 1 else float("nan"),
         "mean_error_mm": float(metrics.mean_error(errors)),

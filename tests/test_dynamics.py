@@ -335,7 +335,7 @@ def test_with_scenario_truth():
     assert res.settle_time_s.max() < 0.6  # the shipped damping
     statics = pytest.importorskip("cdpm_env.model.statics")
     eq = statics.solve_equilibrium(truth.anchors_mm, res.free_length_mm, truth.EA_N, truth.weight_N,
-                                   truth.pulley_radius_mm)
+                                   truth.pulley_radius_mm, law=truth.cable_law)
     assert np.hypot(*(res.position_mm - eq.position_mm).T).max() < 0.01
 
 

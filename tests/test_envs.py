@@ -26,8 +26,9 @@ DYN_ID = "cdpm_env/CompensationDynamic-v0"
 IDS = [QS_ID, DYN_ID]
 ANCHORS = np.array([[-750.0, 1050.0], [750.0, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]])
 LI = load_scenario("li2023")
-# the li2023 rig without any error: exact nominal geometry, no friction, no noise (EA 5000 N)
-PERFECT = LI.with_changes(
+# the li2023 rig without any error or unmodelled effect: exact nominal geometry, no friction, no
+# noise (EA 5000 N)
+PERFECT = load_scenario("li2023_rigid").with_changes(
     truth={"anchor_sigma_mm": 0.0, "zero_length_sigma_mm": 0.0, "friction_N": 0.0,
            "EA_rel_sigma": 0.0, "pulley_radius_mm": 0.0},
     sensor={"noise_sigma_mm": 0.0},
@@ -207,13 +208,14 @@ def test_another_rig_seed_is_another_rig():
 
 
 def test_with_a_fixed_rig_seed_reset_seeds_only_the_noise():
+    # li2023_rigid: without cable creep, which makes a kept rig drift from episode to episode
     actions = random_actions(10, seed=4)
-    env = CompensationEnv(rig_seed=9)
+    env = CompensationEnv(scenario="li2023_rigid", rig_seed=9)
     truth = env.rig.truth
     ra = rollout(env, actions, seed=1)
     rig_a = env.rig
     rb = rollout(env, actions, seed=2)
-    assert env.rig is rig_a and env.rig.truth == truth == Rig(LI, truth_seed=9).truth
+    assert env.rig is rig_a and env.rig.truth == truth == Rig("li2023_rigid", truth_seed=9).truth
     sigma = LI.sensor.noise_sigma_mm
     for seed, steps in ((1, ra), (2, rb)):
         # the seeding rule: the noise generator is default_rng(np_random.integers(2**63 - 1))

@@ -79,7 +79,8 @@ class ElastostaticCompensation(CommandLayer):
     min_tension_N : minimum cable tension of the commanded distributions.
     noise_sigma_mm : the camera's noise per axis (default: the scenario's [sensor] value, a
         known specification of the measuring system).
-    pulley_radius_mm : the known pulley radius (default: the scenario's design value).
+    pulley_radius_mm : the known pulley radius (default: the design value, ``[mechanism]
+        pulley_radius_mm``; the true radius is the rig's secret).
     tension_reference : ``"calibration"`` (default) or ``"pretension"``, see
         :func:`compensated_commands`.
     """
@@ -121,7 +122,7 @@ class ElastostaticCompensation(CommandLayer):
         if self.noise_sigma_mm <= 0:
             self.noise_sigma_mm = 0.01  # a noise-free camera: any small whitening scale
         self.pulley_radius_mm = float(
-            sc.truth.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
+            sc.mechanism.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
         )
         self.plan = None
         self.identification = None

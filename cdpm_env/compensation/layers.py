@@ -62,6 +62,18 @@ class CommandLayer(gym.Wrapper):
         return obs, info
 
 
+#: how often a grid vertex the camera missed is measured again before giving up
+MAX_REMEASURE = 5
+
+
+def detected_rows(res) -> np.ndarray:
+    """(n,) bool: the rows of a :class:`cdpm_env.sim.rig.RigResult` the camera detected (a
+    dropout is NaN with ``detected`` False; every consumer drops or re-measures those rows)."""
+    if getattr(res, "detected", None) is not None:
+        return np.asarray(res.detected, dtype=bool)
+    return np.all(np.isfinite(res.measured_mm), axis=1)
+
+
 def _has_command_layer(env: gym.Env) -> bool:
     while isinstance(env, gym.Wrapper):
         if isinstance(env, CommandLayer):
@@ -139,8 +151,9 @@ class GeometricCompensation(CommandLayer):
         commands = base.nominal_command(self.points_mm)
         res = rig.execute(commands)
         lengths = base.mechanism.geometric_from_command(commands)
+        seen = detected_rows(res)  # a camera dropout: the identification drops the row
         self.identification = rigid.identify_rigid(
-            base.mechanism, lengths, res.measured_mm, **self.identify_kwargs
+            base.mechanism, lengths[seen], res.measured_mm[seen], **self.identify_kwargs
         )
         self.model = self.identification.model
         self._cache = {}
@@ -339,9 +352,21 @@ class GridIDWCompensation(CommandLayer):
         vertices, index = targets.unique_vertices(base.targets_mm, self.grid_mm)
         if self.order == "path":
             vertices = vertices[path_order(base.targets_mm, vertices, index)]
-        res = rig.execute(self.inner_command_for(vertices))
+        commands = self.inner_command_for(vertices)
+        measured = rig.execute(commands).measured_mm
+        # camera dropouts: re-measure the vertices it missed (a second pass in the same order,
+        # so each is approached from the vertex measured before it), up to MAX_REMEASURE passes
+        for _ in range(MAX_REMEASURE):
+            missing = np.flatnonzero(~np.all(np.isfinite(measured), axis=1))
+            if missing.size == 0:
+                break
+            measured[missing] = rig.execute(commands[missing]).measured_mm
+        missing = np.flatnonzero(~np.all(np.isfinite(measured), axis=1))
+        if missing.size:
+            raise RuntimeError(f"GridIDWCompensation: the camera missed grid vertex "
+                               f"{vertices[missing[0]].tolist()} {MAX_REMEASURE + 1} times")
         self.interpolator = CableSpaceIDW(
-            base.mechanism.anchors_mm, self.grid_mm, vertices, res.measured_mm, self.power
+            base.mechanism.anchors_mm, self.grid_mm, vertices, measured, self.power
         )
 
     def command_for(self, points_mm: np.ndarray) -> np.ndarray:
@@ -359,4 +384,5 @@ __all__: Sequence[str] = [
     "GridIDWCompensation",
     "consistent_lengths",
     "correction_problems",
+    "detected_rows",
 ]

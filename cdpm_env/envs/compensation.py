@@ -113,6 +113,7 @@ class CompensationEnv(gym.Env):
             self.rig = self._make_rig(rig_seed)
         self._k = 0
         self._last_error_xy = np.zeros(2)
+        self._last_detected_error = 0.0
         self._path_true: list[np.ndarray] = []
         self._last_result = None
 
@@ -140,6 +141,7 @@ class CompensationEnv(gym.Env):
         self.rig.reset()
         self._k = 0
         self._last_error_xy = np.zeros(2)
+        self._last_detected_error = 0.0
         self._path_true = []
         self._last_result = None
         return self._observation(), {"measurements": self.rig.measurements}
@@ -174,12 +176,18 @@ class CompensationEnv(gym.Env):
         self._last_result = res
         position = res.position_mm[0]
         measured = res.measured_mm[0]
+        detected = bool(np.all(np.isfinite(measured)))
         err_xy = measured - target
         true_xy = position - target
-        self._last_error_xy = err_xy
+        if detected:
+            self._last_error_xy = err_xy
+            self._last_detected_error = float(np.hypot(*err_xy))
         self._path_true.append(position.copy())
         self._k += 1
-        error = float(np.hypot(*err_xy))
+        # a camera dropout: the error is unknown (NaN in info); the observation keeps the last
+        # detected error and the reward is minus that error (carried forward, never NaN)
+        error = float(np.hypot(*err_xy)) if detected else float("nan")
+        reward = -error if detected else -self._last_detected_error
         terminated = self._k >= len(self.targets_mm) or not bool(res.ok[0])
         info = {
             "target_mm": target.copy(),
@@ -196,10 +204,11 @@ class CompensationEnv(gym.Env):
             "action_clipped": clipped,
             "step": k,
             "ok": bool(res.ok[0]),
+            "detected": detected,
         }
         if not res.ok[0]:
             info["fault"] = res.messages[0]
-        return self._observation(), -error, terminated, False, info
+        return self._observation(), reward, terminated, False, info
 
     def render(self):
         if self.render_mode != "rgb_array":

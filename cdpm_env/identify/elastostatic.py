@@ -575,7 +575,8 @@ def identify_elastostatic(
     ----------
     mechanism : the nominal mechanism.
     commands : (N, m) drive lengths in execution order, from ``start_state`` (default home).
-    measured : (N, 2) measured positions, mm.
+    measured : (N, 2) measured positions, mm; a row of NaN is a camera dropout (executed, not
+        measured: its residual is dropped).
     prior : ``"default"`` (:class:`ElastostaticPrior`), an :class:`ElastostaticPrior`, or None (no
         prior rows: plain least squares, e.g. for noise-free data).
     fit : groups to fit, from ``GROUPS``; the others stay at the prior mean (or ``initial``).
@@ -590,17 +591,26 @@ def identify_elastostatic(
         raise ValueError(f"commands must have shape (N, {m}), got {c.shape}")
     if y.shape != (c.shape[0], 2):
         raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
-    for name, a in (("commands", c), ("measured", y)):
-        if not np.all(np.isfinite(a)):
-            row = int(np.argwhere(~np.isfinite(a))[0, 0])
-            raise ValueError(f"{name} row {row} is not finite")
+    if not np.all(np.isfinite(c)):
+        row = int(np.argwhere(~np.isfinite(c))[0, 0])
+        raise ValueError(f"commands row {row} is not finite")
+    # a camera dropout is a NaN row: the pose was executed (it shapes the friction history)
+    # but is not measured; the fit drops its residuals
+    seen = np.all(np.isfinite(y), axis=1)
+    partial = np.flatnonzero(np.isnan(y).any(axis=1) & ~np.isnan(y).all(axis=1)
+                             | np.isinf(y).any(axis=1))
+    if partial.size:
+        raise ValueError(f"measured row {int(partial[0])} is not finite (a dropout is NaN in "
+                         "both coordinates)")
+    if not seen.any():
+        raise ValueError("measured has no detected row (every row is NaN)")
     if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
         raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
     pri, use_prior = _resolve_prior(prior)
     pmap = ParameterMap.build(m, fit)
     k = pmap.G.shape[1]
     N = c.shape[0]
-    if not use_prior and 2 * N < k:
+    if not use_prior and 2 * int(seen.sum()) < k:
         raise ValueError(f"{N} measurements cannot identify {k} parameters without a prior")
     state = home_state(mechanism) if start_state is None else start_state
     mean_model = pri.mean_model(mechanism, pulley_radius_mm)
@@ -637,16 +647,18 @@ def identify_elastostatic(
     def model_of(x):
         return template.with_theta(base + G @ x)
 
+    n_seen = int(seen.sum())
+
     def resid(x):
         P = model_of(x).predict(c, state)
-        r = ((y - P) / noise_sigma_mm).ravel()
+        r = ((y[seen] - P[seen]) / noise_sigma_mm).ravel()
         if use_prior:
             r = np.concatenate([r, (x - x_prior) / x_sigma])
         return r
 
     def jac(x):
         _, J = model_of(x).sensitivity(c, state)
-        Jd = -(J @ G).reshape(2 * N, k) / noise_sigma_mm
+        Jd = -(J[seen] @ G).reshape(2 * n_seen, k) / noise_sigma_mm
         if use_prior:
             Jd = np.vstack([Jd, np.diag(1.0 / x_sigma)])
         return Jd
@@ -667,7 +679,7 @@ def identify_elastostatic(
     x = nat(sol.x)
     model = model_of(x)
     Jw = jac(x)
-    Jdata = Jw[: 2 * N]
+    Jdata = Jw[: 2 * n_seen]
     # covariance of x: (J^T J)^-1 of the whitened problem
     JtJ = Jw.T @ Jw
     cov = np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True)
@@ -691,11 +703,11 @@ def identify_elastostatic(
         "friction_half_width_mm": theta_std[4 * m :],
     }
     P = model.predict(c, state)
-    rms = float(np.sqrt(np.mean(np.sum((y - P) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(np.sum((y[seen] - P[seen]) ** 2, axis=1))))
     return ElastostaticIdentification(
         model=model, names=pmap.names, x=x, x_std=x_std, covariance=cov, std=std,
         singular_values=sv, condition_number=cond, weak=weak, rms_residual_mm=rms,
-        n_measurements=N, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
+        n_measurements=n_seen, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
         noise_sigma_mm=float(noise_sigma_mm), parameter_map=pmap,
     )
 

@@ -26,7 +26,8 @@ raises :class:`RigFault` naming the first bad row instead, before the rig's stat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -34,9 +35,12 @@ import numpy as np
 from cdpm_env.model import statics
 from cdpm_env.model.friction import PlayState, play_operator
 from cdpm_env.model.kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
-from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario
+from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario, simulation
 
 FIDELITIES = ("kinematic", "quasi_static", "dynamic")
+#: creep: fixed-point passes over a batch at most, and the history change that ends them (mm)
+CREEP_PASSES = 8
+CREEP_TOL_MM = 1e-12
 DYNAMIC_MODES = ("settle", "run")
 
 
@@ -68,6 +72,17 @@ class RigResult:
     messages: tuple
     detected: np.ndarray | None = None
     time_s: np.ndarray | None = None
+
+
+def _in_simulation(method):
+    """Run a rig method inside :func:`cdpm_env.sim.scenario.simulation` (the only place where a
+    sealed truth may be read)."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with simulation():
+            return method(self, *args, **kwargs)
+
+    return wrapper
 
 
 def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
@@ -107,6 +122,7 @@ class Rig:
         at the end of each period, a trajectory in time).
     """
 
+    @_in_simulation
     def __init__(
         self,
         scenario: Any = "li2023",
@@ -150,10 +166,8 @@ class Rig:
         #: quasi-static fidelity) or the simulated time it took (dynamic); never reset
         self.clock_s = 0.0
         self._creep = np.zeros(self.m)
-        if self._creep_law is not None:
-            # the cables have hung pretensioned at home long before: creep at its steady state
-            eq, l0 = self._equilibrium(self.home_command_mm[None, :], np.zeros((1, self.m)))
-            self._creep = self._creep_law.steady_mm(eq.tensions_N[0], l0[0])
+        if self._creep_law is not None or not self._law.is_plain:
+            self._home_the_drives()
         self._sim = None
         if fidelity == "dynamic":
             from cdpm_env.sim.dynamics import DynamicSimulator  # lazy: pymunk only when asked for
@@ -161,6 +175,24 @@ class Rig:
             self._sim = DynamicSimulator(self.truth, self.truth.mass_kg)
             self._sim.reset(creep_mm=self._creep)
         self.reset()
+
+    def _home_the_drives(self) -> None:
+        """Homing under pretension: a real rig's drive zeros are set with the cables taut at the
+        home pose, so what stretches in series there (routing, frame) and the creep the cables
+        have reached hanging there belong to the zero lengths. With the home tensions T_h of the
+        plain cable law: ``dl_i -= c_i T_h,i + x_h,i`` (c the series compliance, x_h the creep
+        steady state phi T_h l0 / EA, the initial creep), so that the home command gives the
+        home tensions of the rig without these effects to first order."""
+        t = self.truth
+        home = self.home_command_mm[None, :]
+        l0 = t.free_length_from_command(home)
+        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        T_h = eq.tensions_N[0]
+        offset = -t.series_compliance_mm_per_N * T_h if not self._law.is_plain else 0.0
+        if self._creep_law is not None:
+            self._creep = self._creep_law.steady_mm(T_h, l0[0])
+            offset = offset - self._creep
+        self.truth = replace(t, zero_length_mm=t.zero_length_mm + offset)
 
     @property
     def creep_mm(self) -> np.ndarray:
@@ -184,6 +216,7 @@ class Rig:
         """The pulley friction state (delta and last command), carried across executes."""
         return self._play
 
+    @_in_simulation
     def reset(self) -> None:
         """Return the friction state to the home pose: delta = 0, last command = the home command.
 
@@ -223,20 +256,33 @@ class Rig:
     def _quasi_static(self, c: np.ndarray):
         """Friction, creep and the equilibria of the commands ``c`` in execution order.
 
-        Creep makes each row's free length depend on the tensions of the rows before it; one
-        fixed-point pass resolves it: the equilibria with the creep at the start of the call
-        give the tensions that drive the creep history (:meth:`CreepLaw.history`, one move of
-        ``control_period_s`` per row), then the equilibria are solved again with that history
-        (from the first solution). The error of the pass is the creep change within the call
-        times the relative tension change it causes (below 1e-6 mm for the li2023 rig)."""
+        With creep, row k's free length holds the creep x_k at the end of move k, and the move
+        advances the creep with the tension T_k(x_{k-1}) of its pose at the creep it started with
+        (:meth:`CreepLaw.history`, moves of ``control_period_s``): a sequential recursion. It is
+        solved for the whole batch by fixed-point passes (equilibria of every row with the
+        current creep history, the history from their tensions, again), which converge to the
+        sequential definition (the contraction factor is about k phi dt l0 / (tau EA), ~1e-5 for
+        li2023), until the history changes by less than ``CREEP_TOL_MM``; so one call or one
+        call per row give the same numbers to the solver's tolerance."""
         delta, new_state = play_operator(c, self._half_width, self._play)
         law = self._creep_law
-        if law is None:
+        if law is None or c.shape[0] == 0:
             eq, l0 = self._equilibrium(c, delta)
             return eq, l0, new_state, None
-        eq1, l01 = self._equilibrium(c, delta, self._creep)
-        x = law.history(self._creep, eq1.tensions_N, l01 - self._creep, self.control_period_s)
-        eq, l0 = self._equilibrium(c, delta, x, P0=eq1.position_mm)
+        x0 = self._creep
+        before = np.tile(x0, (c.shape[0], 1))  # x_{k-1} of every row
+        eq = None
+        for _ in range(CREEP_PASSES):
+            eq_b, l0_b = self._equilibrium(c, delta, before,
+                                           P0=None if eq is None else eq.position_mm)
+            x = law.history(x0, eq_b.tensions_N, l0_b - before, self.control_period_s)
+            new_before = np.vstack([x0[None, :], x[:-1]])
+            change = float(np.max(np.abs(new_before - before)))
+            before = new_before
+            eq = eq_b
+            if change <= CREEP_TOL_MM:
+                break
+        eq, l0 = self._equilibrium(c, delta, x, P0=eq_b.position_mm)
         return eq, l0, new_state, x[-1]
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
@@ -259,6 +305,7 @@ class Rig:
     def _inside(self, P: np.ndarray) -> np.ndarray:
         return np.all(P @ self._hull[:, :2].T + self._hull[:, 2] <= 0.0, axis=1)
 
+    @_in_simulation
     def execute(self, commands_mm: Any, *, measure: bool = True) -> RigResult:
         """Execute drive-length commands ``(n, m)`` in order and (by default) measure each pose.
 

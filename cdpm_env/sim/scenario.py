@@ -58,6 +58,8 @@ order (all draws are made even when a sigma is 0, so changing one sigma never sh
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -483,7 +485,8 @@ def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
             "drum_phase_rad": phase,
             "drum_circumference_mm": mech.drum_circumference_mm,
         }
-    return RigTruth(
+    cls = SealedRigTruth if isinstance(spec, SealedTruthSpec) else RigTruth
+    return cls(
         anchors_mm=mech.anchors_mm + spec.anchor_sigma_mm * z_anchor,
         zero_length_mm=spec.zero_length_sigma_mm * z_zero,
         EA_N=mech.cable_EA_N * np.maximum(0.05, 1.0 + spec.EA_rel_sigma * z_ea),
@@ -499,6 +502,53 @@ def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
         creep_time_s=spec.creep_time_s,
         **effects,
     )
+
+
+# -- knowledge separation ----------------------------------------------------------------------
+#: True while the simulated rig (``cdpm_env.sim.rig.Rig``) runs: the only code that may read a
+#: scenario's [truth] and a rig's hidden truth.
+_SIMULATING: contextvars.ContextVar[bool] = contextvars.ContextVar("cdpm_simulating", default=False)
+
+
+class TruthAccessError(RuntimeError):
+    """The truth of a sealed scenario was read outside the simulated rig."""
+
+
+@contextlib.contextmanager
+def simulation():
+    """Context of the simulated rig: inside it, sealed truths may be read."""
+    token = _SIMULATING.set(True)
+    try:
+        yield
+    finally:
+        _SIMULATING.reset(token)
+
+
+class _Sealed:
+    """Mixin: every non-dunder attribute read outside :func:`simulation` raises."""
+
+    def __getattribute__(self, name: str):
+        if not name.startswith("__") and not _SIMULATING.get():
+            raise TruthAccessError(f"the hidden truth ({type(self).__name__}.{name}) was read "
+                                   "outside the simulated rig")
+        return object.__getattribute__(self, name)
+
+
+class SealedTruthSpec(_Sealed, TruthSpec):
+    """A :class:`TruthSpec` that only the simulated rig may read (tests of knowledge separation:
+    a compensator, planner or identification that reads it raises :class:`TruthAccessError`)."""
+
+
+class SealedRigTruth(_Sealed, RigTruth):
+    """The :class:`RigTruth` a rig draws from a :class:`SealedTruthSpec`."""
+
+
+def sealed(scenario: Scenario) -> Scenario:
+    """``scenario`` with its [truth] sealed (see :class:`SealedTruthSpec`)."""
+    with simulation():
+        spec = SealedTruthSpec(**scenario.truth.to_mapping())
+        return Scenario(scenario.name, scenario.mechanism, spec, scenario.sensor,
+                        scenario.description)
 
 
 def scenario_dir() -> Path:
@@ -544,6 +594,9 @@ def load_scenario(spec: str | Path | Mapping[str, Any] | Scenario) -> Scenario:
 
 __all__ = [
     "RigTruth",
+    "SealedRigTruth",
+    "SealedTruthSpec",
+    "TruthAccessError",
     "Scenario",
     "SensorSpec",
     "TruthSpec",
@@ -551,4 +604,6 @@ __all__ = [
     "draw_truth",
     "load_scenario",
     "scenario_dir",
+    "sealed",
+    "simulation",
 ]
