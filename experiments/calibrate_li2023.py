@@ -212,6 +212,12 @@ def population(seeds, n_runs: int, values: dict | None = None) -> dict:
     (the share of rigs whose figure is below the paper's, in %)."""
     with tempfile.TemporaryDirectory() as tmp:
         per_seed = figures_per_seed(values or {}, seeds, n_runs, Path(tmp))
+    return summarise_population(per_seed, list(seeds), n_runs)
+
+
+def summarise_population(per_seed: dict, seeds: list, n_runs: int) -> dict:
+    """:func:`population` from per-seed figures ``{figure: [value per seed]}`` (e.g. merged
+    from several processes that each ran a range of seeds)."""
     out = {}
     for k, vals in per_seed.items():
         v = np.asarray(vals)
@@ -220,7 +226,32 @@ def population(seeds, n_runs: int, values: dict | None = None) -> dict:
                   "paper_percentile": float(100.0 * np.mean(v < PAPER[k])),
                   "ratio": float(np.median(v) / PAPER[k])}
     return {"seeds": [int(seeds[0]), int(seeds[-1])], "n_seeds": len(seeds), "n_runs": n_runs,
-            "figures": out}
+            "figures": out, "per_seed": per_seed}
+
+
+LABELS = {
+    "static_mean_none": "static points, mean error before",
+    "static_max_none": "static points, max error before",
+    "static_mean_issa": "static points, mean error after ISSA",
+    "static_max_issa": "static points, max error after ISSA",
+    "atp_none": "P2P3 AT_p before",
+    "atp_issa": "P2P3 AT_p after ISSA",
+    "atp_idw40": "P2P3 AT_p after IDW 40 mm",
+    "atp_idw20": "P2P3 AT_p after IDW 20 mm",
+    "atp_idw10": "P2P3 AT_p after IDW 10 mm",
+}
+
+
+def markdown_table(pop: dict) -> str:
+    """The docs table of a :func:`population` result."""
+    rows = ["| figure | paper | median | q10 - q90 | paper's percentile | ratio | within +-25 % |",
+            "|---|---|---|---|---|---|---|"]
+    for k, f in pop["figures"].items():
+        ok = "yes" if 0.75 <= f["ratio"] <= 1.25 else "**no**"
+        rows.append(f"| {LABELS[k]} | {PAPER[k]:.3f} mm | {f['median']:.3f} mm | "
+                    f"{f['q10']:.2f} - {f['q90']:.2f} mm | {f['paper_percentile']:.0f} % | "
+                    f"{f['ratio']:.2f} | {ok} |")
+    return "\n".join(rows)
 
 
 def main(argv=None) -> int:
@@ -259,7 +290,7 @@ def main(argv=None) -> int:
         result = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
         result["population"] = population(list(range(args.population)), args.n_runs)
         atomic_write(args.out, json.dumps(result, indent=1))
-        print(json.dumps(result["population"], indent=1))
+        print(markdown_table(result["population"]))
         return 0
     if args.shipped_only:
         result = json.loads(Path(args.out).read_text())

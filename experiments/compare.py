@@ -160,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="small fixed configuration for CI (QUICK_METHODS x QUICK_SEEDS)")
     ap.add_argument("--scenario", action="append", metavar="NAME|PATH",
                     help=f"scenario name or TOML file (repeat or comma-separate for several; "
-                         f"default {DEFAULT_SCENARIO})")
+                         f"default {', '.join(_methods.DEFAULT_SCENARIOS)} side by side; "
+                         f"--quick: {DEFAULT_SCENARIO})")
     ap.add_argument("--seeds", metavar="LIST", help="seeds, e.g. 1,2,3 or 0-9 (default: 0-9, "
                                                     "--quick: the quick seeds)")
     ap.add_argument("--methods", metavar="A,B", action="append",
@@ -200,7 +201,8 @@ def resolve_config(args: argparse.Namespace) -> dict:
         seeds = parse_seeds(args.seeds)
     else:
         seeds = list(_methods.QUICK_SEEDS if quick else _methods.DEFAULT_SEEDS)
-    scenarios = [resolve_scenario(s) for s in _split(args.scenario)] or [DEFAULT_SCENARIO]
+    scenarios = [resolve_scenario(s) for s in _split(args.scenario)] or list(
+        _methods.QUICK_SCENARIOS if quick else _methods.DEFAULT_SCENARIOS)
     if args.trajectories:
         trajectories = _split(args.trajectories)
     else:

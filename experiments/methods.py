@@ -115,6 +115,10 @@ QUICK_METHODS = ("none", "geometric", "issa", "ssa", *(f"issa+idw{g}" for g in G
                  "best")
 DEFAULT_SEEDS = tuple(range(10))
 DEFAULT_SCENARIO = "li2023"
+#: The default run reports the calibrated rig with its unmodelled effects and, side by side, the
+#: same rig without them (the world consistent with the elastostatic model); --quick: the first.
+DEFAULT_SCENARIOS = ("li2023", "li2023_rigid")
+QUICK_SCENARIOS = (DEFAULT_SCENARIO,)
 TRAJECTORIES = ("line", "circle")
 QUICK_TRAJECTORIES = ("line",)
 QUICK_SEEDS = (0, 1, 2)

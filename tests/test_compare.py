@@ -105,18 +105,17 @@ def test_dask_local_cluster_gives_the_process_executor_numbers():
 
 
 def test_calibrated_li2023_stays_in_the_paper_band():
-    """The figures the calibration matches (docs/calibration.md) stay within +-25 % of the paper
-    for the median over 10 seeds; the ones it cannot match stay on their documented side.
+    """The population medians of the figures the calibration matches (docs/calibration.md) stay
+    within +-25 % of the paper on the fixed rig seeds 0-29; the ones it cannot match stay on their
+    documented side. The calibration was fitted on other seeds (1000-1023), so this is not a
+    test on the fit's own seeds.
 
-    Reduced: 3 measured runs per cell instead of 10. The seeds are not reduced: the
-    uncompensated figures vary by tens of percent from one rig seed to the next (on seeds 0-4 the
-    static mean before compensation is 1.8x the paper's), so the band holds for the median over
-    the 10 seeds the calibration used, not for fewer."""
+    Reduced: 3 measured runs per cell instead of 10 (about 40 s on the 2-core machine)."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         values = {}  # the shipped li2023 as it is
-        figs = calibrate_li2023.figures(values, range(10), 3, Path(tmp))
+        figs = calibrate_li2023.figures(values, range(30), 3, Path(tmp))
     ratios = {k: figs[k] / calibrate_li2023.PAPER[k] for k in calibrate_li2023.PAPER}
     for name in calibrate_li2023.MATCHED:
         assert 0.75 <= ratios[name] <= 1.25, (name, ratios[name])

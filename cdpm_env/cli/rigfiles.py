@@ -7,7 +7,7 @@ Formats (see ``docs/beyond_paper.md``):
 
 * ``rig.toml``: a scenario-style TOML with at least ``[mechanism]`` (``anchors_mm``, ``mass_kg``,
   ``cable_EA_N``, ``pretension_N``, optionally ``pulley_radius_mm``). A full scenario file is
-  accepted: ``[truth]`` is ignored except for its ``pulley_radius_mm`` (a design value), the
+  accepted: ``[truth]`` is ignored (the design pulley radius is ``[mechanism] pulley_radius_mm``), the
   noise sigma is read from ``[sensor] noise_sigma_mm``; an ``[identified]`` file is accepted too.
 * ``measured.csv``: header row; columns ``c1..cm`` (commanded drive lengths, mm, in execution
   order from the home pose) or ``x_cmd_mm,y_cmd_mm`` (commanded positions, converted to drive
@@ -35,7 +35,7 @@ import tomllib
 from cdpm_env.fileio import atomic_write
 from cdpm_env.identify.elastostatic import ElastostaticIdentification, ElastostaticModel
 from cdpm_env.identify.planning import nominal_commands
-from cdpm_env.model.mechanism import MECHANISM_KEYS, Mechanism
+from cdpm_env.model.mechanism import MECHANISM_KEYS, MECHANISM_OPTIONAL, Mechanism
 from cdpm_env.sim.scenario import toml_value
 
 
@@ -173,17 +173,17 @@ def read_rig_toml(path) -> RigFile:
         raise RigIOError(f"{path}: no [mechanism] table")
     table = dict(data["mechanism"])
     radius = 0.0
+    # the design radius only: a scenario's [truth] is the simulated rig's secret, never read here
     if "pulley_radius_mm" in table:
-        radius = _toml_number(path, "[mechanism]", "pulley_radius_mm", table.pop("pulley_radius_mm"))
-    elif isinstance(data.get("truth"), dict) and "pulley_radius_mm" in data["truth"]:
-        radius = _toml_number(path, "[truth]", "pulley_radius_mm", data["truth"]["pulley_radius_mm"])
+        radius = _toml_number(path, "[mechanism]", "pulley_radius_mm", table["pulley_radius_mm"])
     elif isinstance(data.get("identified"), dict) and "pulley_radius_mm" in data["identified"]:
         radius = _toml_number(path, "[identified]", "pulley_radius_mm",
                               data["identified"]["pulley_radius_mm"])
-    unknown = sorted(set(table) - set(MECHANISM_KEYS))
+        table["pulley_radius_mm"] = radius
+    allowed = list(MECHANISM_KEYS) + list(MECHANISM_OPTIONAL)
+    unknown = sorted(set(table) - set(allowed))
     if unknown:
-        raise RigIOError(f"{path}: [mechanism] has unknown key(s) {unknown}; allowed: "
-                         f"{list(MECHANISM_KEYS) + ['pulley_radius_mm']}")
+        raise RigIOError(f"{path}: [mechanism] has unknown key(s) {unknown}; allowed: {allowed}")
     try:
         mech = Mechanism.from_mapping(table)
     except ValueError as exc:

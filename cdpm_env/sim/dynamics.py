@@ -54,6 +54,8 @@ from cdpm_env.model.mechanism import GRAVITY_M_S2, weight_of
 N_TO_PYMUNK = 1000.0
 #: gravity at the pymunk boundary, mm/s^2
 GRAVITY_MM_S2 = GRAVITY_M_S2 * 1000.0
+#: cable creep is advanced every this many control substeps (10 ms; creep times are minutes)
+CREEP_EVERY = 10
 #: default cable damping if the truth carries none, N*s/mm (zeta ~ 0.5 on the li2023 rig)
 DEFAULT_DAMPING_N_S_PER_MM = 0.03
 
@@ -325,7 +327,9 @@ class DynamicSimulator:
         creep = getattr(truth, "creep", None)
         #: creep (Kelvin-Voigt unit of the standard linear solid), None when off
         self._creep_law = creep
-        self._creep_decay = 1.0 if creep is None else math.exp(-self.dt_s / creep.time_s)
+        #: the creep advances every CREEP_EVERY control substeps, exactly over that interval
+        self._creep_decay = (1.0 if creep is None
+                             else math.exp(-CREEP_EVERY * self.dt_s / creep.time_s))
         self._creep_ratio = 0.0 if creep is None else float(creep.ratio)
         self._creep = [0.0] * m
         self.body.velocity_func = self.forces
@@ -453,9 +457,9 @@ class DynamicSimulator:
         return out
 
     def _creep_step(self) -> None:
-        """Advance the creep extensions over one substep with the substep's spring tensions
-        (exact exponential update of :class:`cdpm_env.model.creep.CreepLaw`), and move the free
-        lengths with them."""
+        """Advance the creep extensions over CREEP_EVERY substeps with the spring tensions of the
+        last one (exact exponential update of :class:`cdpm_env.model.creep.CreepLaw` with the
+        tension held), and move the free lengths with them."""
         f = self.forces
         a = self._creep_decay
         phi = self._creep_ratio
@@ -476,9 +480,9 @@ class DynamicSimulator:
         else:
             for _ in range(self.n_inner):
                 self.space.step(self._dt_inner)
-        if self._creep_law is not None:
-            self._creep_step()
         self.substeps += 1
+        if self._creep_law is not None and self.substeps % CREEP_EVERY == 0:
+            self._creep_step()
 
     def rest_error_mm(self) -> float:
         """Estimated distance (mm) of the body from its rest position with the current free

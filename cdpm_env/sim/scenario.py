@@ -594,11 +594,11 @@ def load_scenario(spec: str | Path | Mapping[str, Any] | Scenario) -> Scenario:
 
 __all__ = [
     "RigTruth",
+    "Scenario",
     "SealedRigTruth",
     "SealedTruthSpec",
-    "TruthAccessError",
-    "Scenario",
     "SensorSpec",
+    "TruthAccessError",
     "TruthSpec",
     "available_scenarios",
     "draw_truth",
