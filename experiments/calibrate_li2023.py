@@ -14,13 +14,14 @@ figures are the medians over the seeds of:
   grid-IDW (1.791 / 1.569 / 1.548 mm).
 
 Free parameters (``--free``; default): the exit-point and zero-length error sigmas (they set the
-uncompensated error), the pulley friction (the direction-dependent error no direction-blind method
-removes), the linear guides' misalignment (the drives' cosine error) and the frame stiffness at the
-exit points. Each is held inside the range a real rig of this kind allows (:data:`PLAUSIBLE`,
-sources in docs/calibration.md) by a penalty outside it. Fixed at values from their sources: the
-15 mm design / 15.5 mm true pulley radius, the elastic routing (= the 1500 mm drive segment), the
-sensor scale error, the creep law, EA 5000 N with an 11 % spread, and the paper's camera (sigma
-0.16 mm per axis: mean radial error 0.2 mm, Section 4.1). The objective is the sum of squared log
+uncompensated error) and the pulley friction (the direction-dependent error no direction-blind
+method removes); the linear guides' misalignment, the frame stiffness and the routing length may
+be freed too (they have no leverage on the figures after compensation). Each is held inside
+the range a real rig of this kind allows (:data:`PLAUSIBLE`, sources in docs/calibration.md) by
+a penalty outside it. Fixed at values from their sources: the 15 mm design / 15.5 mm true pulley
+radius, the elastic routing, the guide misalignment, the frame stiffness, the sensor scale
+error, the creep law, EA 5000 N with an 11 % spread, and the paper's camera (sigma 0.16 mm per
+axis: mean radial error 0.2 mm, Section 4.1). The objective is the sum of squared log
 ratios ours / paper of the population medians over ``--seeds`` rigs, minimised by Nelder-Mead on
 log parameters with common random numbers (the same seeds throughout, so it is smooth).
 
@@ -69,9 +70,9 @@ FIGURES = (
 #: Figures whose population median the shipped li2023 holds within +-25 % of the paper (on the
 #: fixed seeds of tests/test_compare.py), and those it cannot, with their side (why:
 #: docs/calibration.md).
-MATCHED = ("static_mean_none", "static_max_none", "static_mean_issa", "static_max_issa", "atp_none",
-           "atp_issa", "atp_idw40", "atp_idw20", "atp_idw10")
-UNMATCHED: dict = {}
+MATCHED = ("static_mean_none", "static_max_none", "static_max_issa", "atp_none", "atp_issa",
+           "atp_idw10")
+UNMATCHED = {"static_mean_issa": "below", "atp_idw40": "above", "atp_idw20": "above"}
 
 ALL_PARAMETERS = {
     "anchor_sigma_mm": "truth",
@@ -83,12 +84,12 @@ ALL_PARAMETERS = {
     "frame_stiffness_N_per_mm": "truth",
     "drive_scale_sigma": "truth",
     "creep_ratio": "truth",
+    "routing_length_mm": "truth",
 }
-DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N",
-                "guide_misalignment_sigma_deg", "frame_stiffness_N_per_mm")
+DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N")
 X0 = {"anchor_sigma_mm": 4.0, "zero_length_sigma_mm": 3.0, "cable_EA_N": 5000.0, "friction_N": 3.0,
       "EA_rel_sigma": 0.1, "guide_misalignment_sigma_deg": 3.0, "frame_stiffness_N_per_mm": 50.0,
-      "drive_scale_sigma": 0.001, "creep_ratio": 0.1}
+      "drive_scale_sigma": 0.001, "creep_ratio": 0.1, "routing_length_mm": 750.0}
 #: Physically plausible ranges for this rig (docs/calibration.md gives the source of each); the
 #: fit pays a penalty of 10 log(x / bound)^2 outside them.
 PLAUSIBLE = {
@@ -101,6 +102,7 @@ PLAUSIBLE = {
     "drive_scale_sigma": (0.0, 0.003),
     "creep_ratio": (0.0, 0.3),
     "cable_EA_N": (2000.0, 20000.0),
+    "routing_length_mm": (300.0, 1500.0),
 }
 
 

@@ -182,11 +182,21 @@ def test_pulley_tangent_geometry_against_an_independent_construction():
             np.testing.assert_allclose(u[k, i], (T - P[k]) / straight, atol=1e-12)
 
 
-def test_unmodelled_pulley_radius_error_shifts_the_rig():
-    """The true radius (truth) differs from the design radius (mechanism); the rig uses the
-    true one: the equilibrium equals the solver's with the true radius, not the design's."""
-    rig = Rig("li2023", truth_seed=0)
+def test_the_rig_uses_the_true_pulley_radius_not_the_design_radius():
+    """The true radius (truth) differs from the design radius (mechanism); the rig's equilibrium
+    is the solver's with the true radius, and the design radius would put it elsewhere."""
+    sc = load_scenario("li2023_rigid").with_changes(
+        mechanism={"pulley_radius_mm": 15.0}, truth={"pulley_radius_mm": 15.5, "friction_N": 0.0},
+        name="p")
+    rig = Rig(sc, truth_seed=0)
     assert rig.mechanism.pulley_radius_mm == 15.0 and rig.truth.pulley_radius_mm == 15.5
+    c = rig.mechanism.nominal_command(np.array([[200.0, -150.0], [-250.0, 200.0]]))
+    res = rig.execute(c)
+    t = rig.truth
+    for r, same in ((15.5, True), (15.0, False)):
+        eq = solve_equilibrium(t.anchors_mm, res.free_length_mm, t.EA_N, t.weight_N, r)
+        gap = np.max(np.hypot(*(eq.position_mm - res.position_mm).T))
+        assert (gap < 1e-9) if same else (gap > 1e-3), (r, gap)
 
 
 # -- frame compliance and elastic routing: series springs -------------------------------------------
@@ -280,3 +290,36 @@ def test_fidelities_agree_on_settled_poses_with_every_effect_on():
     eq = solve_equilibrium(t.anchors_mm, rd.free_length_mm, t.EA_N, t.weight_N,
                            t.pulley_radius_mm, law=t.cable_law)
     assert np.max(np.hypot(*(eq.position_mm - rd.position_mm).T)) < 1e-3
+
+
+def test_every_consumer_handles_dropouts_explicitly():
+    from cdpm_env.compensation.layers import GeometricCompensation, GridIDWCompensation
+    from cdpm_env.envs.compensation import CompensationEnv
+    from cdpm_env.identify.elastostatic import identify_elastostatic
+    from cdpm_env.identify.planning import plan_measurements
+
+    sc = load_scenario("li2023_rigid").with_changes(sensor={"dropout_probability": 0.3}, name="d")
+    # the env: a dropout is reported, the reward stays finite (the last detected error)
+    env = CompensationEnv(scenario=sc, trajectory="line", rig_seed=2)
+    env.reset(seed=0)
+    infos = [env.step(np.zeros(4, dtype=np.float32)) for _ in range(30)]
+    missed = [s for s in infos if not s[4]["detected"]]
+    assert missed and all(np.isnan(s[4]["error_mm"]) and np.isfinite(s[1]) for s in missed)
+    assert all(np.all(np.isfinite(s[0])) for s in infos)
+    # geometric identification drops the rows, the grid re-measures its vertices
+    env2 = CompensationEnv(scenario=sc, trajectory="line", rig_seed=2)
+    layered = GridIDWCompensation(GeometricCompensation(env2), grid_mm=40)
+    layered.reset(seed=0)
+    assert layered.env.identification is not None
+    assert np.all(np.isfinite(layered.interpolator.reached_mm))
+    assert np.all(np.isfinite(layered.command_for(env2.targets_mm)))
+    # the elastostatic identification: executed but unmeasured rows keep their place in the
+    # command history (friction) and their residuals are dropped
+    mech = sc.mechanism
+    plan = plan_measurements(mech, 30)
+    rig = Rig(sc, truth_seed=1)
+    res = rig.execute(plan.commands_mm)
+    assert (~res.detected).any()
+    ident = identify_elastostatic(mech, plan.commands_mm, res.measured_mm, max_nfev=30)
+    assert ident.n_measurements == int(res.detected.sum())
+    assert np.isfinite(ident.rms_residual_mm) and ident.rms_residual_mm < 1.0
