@@ -72,10 +72,12 @@ def test_cell_evaluation_equals_stepping_the_env():
     layered = GeometricCompensation(env)
     layered.reset(seed=5)
     state = (env.rig._noise_rng.bit_generator.state, env.rig.measurements)
+    creep = env.rig.creep_mm  # the cables' creep drifts from run to run: start both runs alike
     commands = env.nominal_commands_mm + env.feedforward_mm
     env.rig.reset()
     batched = env.rig.execute(commands).position_mm
     env.rig._noise_rng.bit_generator.state = state[0]
+    env.rig._creep = creep
     layered.reset()
     stepped = np.array([layered.step(np.zeros(4, np.float32))[4]["position_mm"] for _ in range(50)])
     np.testing.assert_allclose(stepped, batched, atol=1e-9)
