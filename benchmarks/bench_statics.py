@@ -85,7 +85,7 @@ def run_effects(n: int = 200_000, repeats: int = 3) -> dict:
     on: equilibria of the solver with the true pulley radius and the series law (routing,
     frame), the same free lengths with the plain law and radius 0 in the same run (for the
     ratio), and the rig's whole ``execute`` (drive transmission, friction play, creep: two
-    equilibrium passes per row) in rows per second."""
+    fixed-point equilibrium passes per batch) in rows per second."""
     from cdpm_env.sim.rig import Rig
 
     rig = Rig("li2023", truth_seed=0)
@@ -142,7 +142,7 @@ def main(argv=None) -> None:
           f"plain law, same free lengths: {e['plain_eq_per_s']:.0f}/s; ratio "
           f"{e['effects_over_plain']:.2f}")
     print(f"li2023 rig.execute with every effect: {e['rig_execute_rows_per_s']:12.0f} rows/s "
-          f"({e['rig_rows']} rows: transmission, friction play, creep with two passes)")
+          f"({e['rig_rows']} rows: transmission, friction play, creep fixed-point passes)")
 
 
 if __name__ == "__main__":
