@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def measured():
     mech = li2023()
     plan = plan_measurements(mech, 40)
-    rig = Rig("li2023", truth_seed=3)
+    rig = Rig("li2023_rigid", truth_seed=3)  # the world the model describes
     rig.reset()
     return plan.commands_mm, rig.execute(plan.commands_mm).measured_mm
 
@@ -367,7 +367,7 @@ def test_streaming_identification_matches_the_direct_one(monkeypatch):
     mech = li2023()
     rng = np.random.default_rng(7)
     P = np.column_stack([rng.uniform(-300, 300, 3000), rng.uniform(-400, 400, 3000)])
-    rig = Rig("li2023", truth_seed=5)
+    rig = Rig("li2023_rigid", truth_seed=5)
     rig.reset()
     cmds = mech.nominal_command(P)
     y = rig.execute(cmds).measured_mm

@@ -28,7 +28,6 @@ interpolated correction on top.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -95,18 +94,12 @@ class RigCalibration:
 
 
 def rig_identity(rig) -> str:
-    """A key that is equal for two rigs with the same hidden machine: the scenario's content, the
-    truth seed and the fidelity (not the noise stream, which only changes the measurements)."""
-    seed = rig.truth_seed
-    if isinstance(seed, np.random.SeedSequence):
-        seed = [str(seed.entropy), list(seed.spawn_key), seed.pool_size]
-    else:
-        seed = int(seed)
-    return json.dumps(
-        {"scenario": rig.scenario.to_mapping(), "truth_seed": seed, "fidelity": rig.fidelity,
-         "control_period_s": rig.control_period_s, "dynamic_mode": rig.dynamic_mode},
-        sort_keys=True, default=repr,
-    )
+    """A key that is equal for two rigs with the same hidden machine: the rig's own opaque
+    ``identity`` (:class:`cdpm_env.sim.rig.Rig` derives it from the scenario's content, the truth
+    seed and the fidelity inside the simulation, so no compensator reads the truth); a rig-like
+    object without one is its own identity."""
+    identity = getattr(rig, "identity", None)
+    return identity if identity is not None else f"object-{id(rig)}"
 
 
 class CommandLayer(gym.Wrapper):
@@ -234,6 +227,18 @@ class CommandLayer(gym.Wrapper):
         return obs, info
 
 
+#: how often a grid vertex the camera missed is measured again before giving up
+MAX_REMEASURE = 5
+
+
+def detected_rows(res) -> np.ndarray:
+    """(n,) bool: the rows of a :class:`cdpm_env.sim.rig.RigResult` the camera detected (a
+    dropout is NaN with ``detected`` False; every consumer drops or re-measures those rows)."""
+    if getattr(res, "detected", None) is not None:
+        return np.asarray(res.detected, dtype=bool)
+    return np.all(np.isfinite(res.measured_mm), axis=1)
+
+
 def _command_layer_below(env: gym.Env) -> CommandLayer | None:
     """The nearest compensator layer inside ``env`` (through other wrappers), or None."""
     while isinstance(env, gym.Wrapper):
@@ -325,7 +330,9 @@ class GeometricCompensation(CommandLayer):
         commands = base.nominal_command(self.points_mm)
         res = rig.execute(commands)
         lengths = base.mechanism.geometric_from_command(commands)
-        return rigid.identify_rigid(base.mechanism, lengths, res.measured_mm, **self.identify_kwargs)
+        seen = detected_rows(res)  # a camera dropout: the identification drops the row
+        return rigid.identify_rigid(base.mechanism, lengths[seen], res.measured_mm[seen],
+                                    **self.identify_kwargs)
 
     def compute(self, points_mm: np.ndarray, state) -> LayerCommands:
         mech = self.env.unwrapped.mechanism
@@ -532,8 +539,19 @@ class GridIDWCompensation(CommandLayer):
             vertices = vertices[[tuple(v) not in known for v in ij]]
             if len(vertices) == 0:
                 return state
-        res = rig.execute(self.inner_command_for(vertices))
-        reached = res.measured_mm
+        commands = self.inner_command_for(vertices)
+        reached = rig.execute(commands).measured_mm
+        # camera dropouts: re-measure the vertices it missed (a second pass in the same order,
+        # so each is approached from the vertex measured before it), up to MAX_REMEASURE passes
+        for _ in range(MAX_REMEASURE):
+            missing = np.flatnonzero(~np.all(np.isfinite(reached), axis=1))
+            if missing.size == 0:
+                break
+            reached[missing] = rig.execute(commands[missing]).measured_mm
+        missing = np.flatnonzero(~np.all(np.isfinite(reached), axis=1))
+        if missing.size:
+            raise RuntimeError(f"GridIDWCompensation: the camera missed grid vertex "
+                               f"{vertices[missing[0]].tolist()} {MAX_REMEASURE + 1} times")
         if state is not None:
             vertices = np.concatenate([state.vertices_mm, vertices])
             reached = np.concatenate([state.reached_mm, reached])
@@ -558,5 +576,6 @@ __all__: Sequence[str] = [
     "RigCalibration",
     "consistent_lengths",
     "correction_problems",
+    "detected_rows",
     "rig_identity",
 ]

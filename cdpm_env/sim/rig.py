@@ -26,7 +26,10 @@ raises :class:`RigFault` naming the first bad row instead, before the rig's stat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+import hashlib
+import json
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -35,10 +38,13 @@ from cdpm_env import validation
 from cdpm_env.model import statics
 from cdpm_env.model.friction import PlayState, play_operator
 from cdpm_env.model.kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
-from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario
+from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario, simulation
 from cdpm_env.values import number
 
 FIDELITIES = ("kinematic", "quasi_static", "dynamic")
+#: creep: fixed-point passes over a batch at most, and the history change that ends them (mm)
+CREEP_PASSES = 8
+CREEP_TOL_MM = 1e-12
 DYNAMIC_MODES = ("settle", "run")
 
 
@@ -53,8 +59,11 @@ class RigResult:
 
     command_mm (n, m) the drive lengths executed; free_length_mm (n, m) the true unstretched
     effector-side lengths l0 = c + dl + delta; position_mm (n, 2) the true attained position;
-    measured_mm (n, 2) position + sensor noise (NaN when ``measure=False``); tensions_N (n, m);
-    slack (n, m) bool; ok (n,) bool; messages: tuple of n strings, "" for rows that are ok.
+    measured_mm (n, 2) position + sensor noise (NaN when ``measure=False`` or where the camera
+    did not detect the target); tensions_N (n, m); slack (n, m) bool; ok (n,) bool; messages:
+    tuple of n strings, "" for rows that are ok; detected (n,) bool: the camera detected the
+    target (False for a dropout and for every row of ``measure=False``), so
+    ``measured_mm[detected]`` is finite; time_s (n,) the rig clock at the end of each move.
     """
 
     command_mm: np.ndarray
@@ -65,6 +74,34 @@ class RigResult:
     slack: np.ndarray
     ok: np.ndarray
     messages: tuple
+    detected: np.ndarray | None = None
+    time_s: np.ndarray | None = None
+
+
+def _in_simulation(method):
+    """Run a rig method inside :func:`cdpm_env.sim.scenario.simulation` (the only place where a
+    sealed truth may be read)."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with simulation():
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
+def _identity(scenario: Scenario, truth_seed: Any, fidelity: str, control_period_s: float,
+              dynamic_mode: str) -> str:
+    """An opaque key, equal for two rigs with the same hidden machine (scenario content, truth
+    seed, fidelity, timing; not the noise stream): compensators keep a calibration per key without
+    reading the truth (:func:`cdpm_env.compensation.layers.rig_identity`)."""
+    if isinstance(truth_seed, np.random.SeedSequence):
+        seed = [str(truth_seed.entropy), list(truth_seed.spawn_key), truth_seed.pool_size]
+    else:
+        seed = int(truth_seed)
+    text = json.dumps({"scenario": scenario.to_mapping(), "truth_seed": seed, "fidelity": fidelity,
+                       "control_period_s": control_period_s, "dynamic_mode": dynamic_mode},
+                      sort_keys=True, default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
@@ -104,6 +141,7 @@ class Rig:
         at the end of each period, a trajectory in time).
     """
 
+    @_in_simulation
     def __init__(
         self,
         scenario: Any = "li2023",
@@ -137,14 +175,50 @@ class Rig:
         self.measurements = 0
         self._hull = validation.hull_equations(self.truth.anchors_mm)
         self._half_width = self.truth.friction_half_width_mm
+        self._law = self.truth.cable_law
+        self._creep_law = self.truth.creep
         self.home_command_mm = self.mechanism.home_command_mm
         self.home_command_mm.setflags(write=False)
+        #: the rig's clock, s: every executed command is a move of ``control_period_s`` (the
+        #: quasi-static fidelity) or the simulated time it took (dynamic); never reset
+        self.clock_s = 0.0
+        self._creep = np.zeros(self.m)
+        if self._creep_law is not None or not self._law.is_plain:
+            self._home_the_drives()
+        self.identity = _identity(self.scenario, truth_seed, fidelity, self.control_period_s,
+                                  dynamic_mode)
         self._sim = None
         if fidelity == "dynamic":
             from cdpm_env.sim.dynamics import DynamicSimulator  # lazy: pymunk only when asked for
 
             self._sim = DynamicSimulator(self.truth, self.truth.mass_kg)
+            self._sim.reset(creep_mm=self._creep)
         self.reset()
+
+    def _home_the_drives(self) -> None:
+        """Homing under pretension: a real rig's drive zeros are set with the cables taut at the
+        home pose, so what stretches in series there (routing, frame) and the creep the cables
+        have reached hanging there belong to the zero lengths. With the home tensions T_h of the
+        plain cable law: ``dl_i -= c_i T_h,i + x_h,i`` (c the series compliance, x_h the creep
+        steady state phi T_h l0 / EA, the initial creep), so that the home command gives the
+        home tensions of the rig without these effects to first order."""
+        t = self.truth
+        home = self.home_command_mm[None, :]
+        l0 = t.free_length_from_command(home)
+        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        T_h = eq.tensions_N[0]
+        offset = -t.series_compliance_mm_per_N * T_h if not self._law.is_plain else 0.0
+        if self._creep_law is not None:
+            self._creep = self._creep_law.steady_mm(T_h, l0[0])
+            offset = offset - self._creep
+        self.truth = replace(t, zero_length_mm=t.zero_length_mm + offset)
+
+    @property
+    def creep_mm(self) -> np.ndarray:
+        """The cables' creep extension (m,) now (0 without creep), carried across executes."""
+        if self._sim is not None:
+            return self._sim.creep_mm
+        return self._creep.copy()
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -161,6 +235,7 @@ class Rig:
         """The pulley friction state (delta and last command), carried across executes."""
         return self._play
 
+    @_in_simulation
     def reset(self) -> None:
         """Return the friction state to the home pose: delta = 0, last command = the home command.
 
@@ -181,17 +256,53 @@ class Rig:
 
     # -- physics ------------------------------------------------------------------------------
     def _equilibrium(
-        self, commands: np.ndarray, delta: np.ndarray
+        self, commands: np.ndarray, delta: np.ndarray, creep=None, P0=None
     ) -> tuple[statics.Equilibrium, np.ndarray]:
-        """The true equilibrium of ``commands`` with friction shifts ``delta``, and the free
-        lengths l0 = c + dl + delta it was solved for."""
+        """The true equilibrium of ``commands`` with friction shifts ``delta`` (and creep
+        extensions ``creep``, (n, m) or (m,)), and the free lengths l0 = g(c) + dl + delta (+ x)
+        it was solved for."""
         t = self.truth
         l0 = t.free_length_from_command(commands, delta)
+        if creep is not None:
+            l0 = l0 + creep
         if np.any(l0 <= 0):
             row = int(np.argwhere(l0 <= 0)[0, 0])
             raise ValueError(f"commands_mm {validation.row_label(row)} gives a non-positive free length")
-        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm,
+                                       P0=P0, law=self._law)
         return eq, l0
+
+    def _quasi_static(self, c: np.ndarray):
+        """Friction, creep and the equilibria of the commands ``c`` in execution order.
+
+        With creep, row k's free length holds the creep x_k at the end of move k, and the move
+        advances the creep with the tension T_k(x_{k-1}) of its pose at the creep it started with
+        (:meth:`CreepLaw.history`, moves of ``control_period_s``): a sequential recursion. It is
+        solved for the whole batch by fixed-point passes (equilibria of every row with the
+        current creep history, the history from their tensions, again), which converge to the
+        sequential definition (the contraction factor is about k phi dt l0 / (tau EA), ~1e-5 for
+        li2023), until the history changes by less than ``CREEP_TOL_MM``; so one call or one
+        call per row give the same numbers to the solver's tolerance."""
+        delta, new_state = play_operator(c, self._half_width, self._play)
+        law = self._creep_law
+        if law is None or c.shape[0] == 0:
+            eq, l0 = self._equilibrium(c, delta)
+            return eq, l0, new_state, None
+        x0 = self._creep
+        before = np.tile(x0, (c.shape[0], 1))  # x_{k-1} of every row
+        eq = None
+        for _ in range(CREEP_PASSES):
+            eq_b, l0_b = self._equilibrium(c, delta, before,
+                                           P0=None if eq is None else eq.position_mm)
+            x = law.history(x0, eq_b.tensions_N, l0_b - before, self.control_period_s)
+            new_before = np.vstack([x0[None, :], x[:-1]])
+            change = float(np.max(np.abs(new_before - before)))
+            before = new_before
+            eq = eq_b
+            if change <= CREEP_TOL_MM:
+                break
+        eq, l0 = self._equilibrium(c, delta, x, P0=eq_b.position_mm)
+        return eq, l0, new_state, x[-1]
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
         return validation.as_commands(commands_mm, self.m, "commands_mm", allow_single=False,
@@ -200,23 +311,26 @@ class Rig:
     def _inside(self, P: np.ndarray) -> np.ndarray:
         return validation.inside_hull(self._hull, P)
 
+    @_in_simulation
     def execute(self, commands_mm: Any, *, measure: bool = True) -> RigResult:
         """Execute drive-length commands ``(n, m)`` in order and (by default) measure each pose.
 
         Every row counts as one measurement when ``measure`` is True."""
         c = self._validate(commands_mm)
         n = c.shape[0]
+        creep = None
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
             what = "forward kinematics did not converge"
+            times = self.clock_s + self.control_period_s * np.arange(1, n + 1)
         elif self._sim is None:
-            delta, new_state = play_operator(c, self._half_width, self._play)
-            eq, l0 = self._equilibrium(c, delta)
+            eq, l0, new_state, creep = self._quasi_static(c)
             P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
             what = "no equilibrium found"
+            times = self.clock_s + self.control_period_s * np.arange(1, n + 1)
         else:
-            P, T, slack, conv, l0, new_state = self._run_dynamic(c)
+            P, T, slack, conv, l0, new_state, times = self._run_dynamic(c)
             what = "did not come to rest"
         inside = self._inside(P)
         all_slack = np.all(slack, axis=1)
@@ -234,13 +348,37 @@ class Rig:
         if self.on_fault == "raise" and not ok.all():
             raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
         self._play = new_state
+        if creep is not None:
+            self._creep = creep
+        if n:
+            self.clock_s = float(times[-1])
         if measure:
-            z = self._noise_rng.standard_normal((n, 2))
-            measured = P + self.truth.noise_sigma_mm * z
+            measured, detected = self._measure(P)
             self.measurements += n
         else:
             measured = np.full((n, 2), np.nan)
-        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages))
+            detected = np.zeros(n, dtype=bool)
+        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times)
+
+    def _measure(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The camera: Gaussian noise, then (only when the sensor has them, so that a plain
+        camera's stream of draws is unchanged) gross errors with probability p_out (an extra
+        N(0, outlier_sigma^2) per axis) and dropouts with probability p_drop (NaN, not detected).
+        Draw order per call: noise (n, 2); then uniform (n,), normal (n, 2), uniform (n,)."""
+        n = P.shape[0]
+        z = self._noise_rng.standard_normal((n, 2))
+        measured = P + self.truth.noise_sigma_mm * z
+        detected = np.ones(n, dtype=bool)
+        sensor = self.scenario.sensor
+        if sensor.faulty:
+            u_out = self._noise_rng.random(n)
+            z_out = self._noise_rng.standard_normal((n, 2))
+            u_drop = self._noise_rng.random(n)
+            gross = u_out < sensor.outlier_probability
+            measured[gross] += sensor.outlier_sigma_mm * z_out[gross]
+            detected = u_drop >= sensor.dropout_probability
+            measured[~detected] = np.nan
+        return measured, detected
 
     def _kinematic(self, c: np.ndarray):
         t = self.truth
@@ -273,11 +411,12 @@ class Rig:
             res = sim.run(c, self.control_period_s, ramp=True)
             conv = np.all(np.isfinite(res.position_mm), axis=1)
         state = sim.friction_state
+        times = self.clock_s + np.cumsum(res.settle_time_s)
         if self.on_fault == "raise":
             inside = self._inside(res.position_mm)
             if not np.all(conv & inside & ~np.all(res.slack, axis=1)):
                 self._sim = saved
-        return res.position_mm, res.tensions_N, res.slack, conv, res.free_length_mm, state
+        return res.position_mm, res.tensions_N, res.slack, conv, res.free_length_mm, state, times
 
     def __repr__(self) -> str:
         return (
