@@ -52,7 +52,9 @@ class Equilibrium:
     """Per-point outcome of :func:`solve_equilibrium`.
 
     position_mm (n, 2), tensions_N (n, m) (>= 0), slack (n, m) bool (tension exactly 0),
-    residual_N (n,) |sum T_i u_i + w|, converged (n,) bool, iterations (max over points).
+    residual_N (n,) |sum T_i u_i + w|, converged (n,) bool, iterations (max over points);
+    sag_mm (n, m) each cable's largest distance from its chord, only with heavy cables
+    (:mod:`cdpm_env.model.statics_sag`), else None.
     """
 
     position_mm: np.ndarray
@@ -61,6 +63,7 @@ class Equilibrium:
     residual_N: np.ndarray
     converged: np.ndarray
     iterations: int
+    sag_mm: np.ndarray | None = None
 
 
 def trilateration(anchors_mm: np.ndarray, lengths_mm: np.ndarray) -> np.ndarray:
@@ -225,6 +228,7 @@ def solve_equilibrium(
     tol_N: float = 1e-9,
     *,
     max_iter: int = 60,
+    cable_weight_N_per_mm: float = 0.0,
 ) -> Equilibrium:
     """Equilibrium positions of the end-effector for every row of free lengths.
 
@@ -237,6 +241,9 @@ def solve_equilibrium(
     pulley_radius_mm : pulley radius (see :mod:`cdpm_env.model.cables`).
     P0 : optional (n, 2) or (2,) start; default the trilateration of ``free_length_mm``.
     tol_N : residual force tolerance, N.
+    cable_weight_N_per_mm : weight of the cables per mm of unstretched length; > 0 solves on
+        Irvine's elastic catenaries (:func:`cdpm_env.model.statics_sag.solve_equilibrium_sag`,
+        which needs ``pulley_radius_mm`` = 0); 0 (default) is the straight cable, unchanged.
     """
     lay = PulleyLayout.build(anchors_mm, pulley_radius_mm)
     m = lay.anchors_mm.shape[0]
@@ -256,6 +263,8 @@ def solve_equilibrium(
         raise ValueError("EA_N must be finite and > 0")
     w = np.asarray(weight_N, dtype=np.float64).reshape(2)
     n = l0.shape[0]
+    if cable_weight_N_per_mm != 0.0:
+        return _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter)
     if P0 is None:
         start = trilateration(lay.anchors_mm, l0 * (1.0 + START_STRAIN))
     else:
@@ -287,3 +296,20 @@ def solve_equilibrium(
         residual[~ok] = np.inf
     conv = ok & (residual <= tol)
     return Equilibrium(P, T, ~taut, residual, conv, iters)
+
+
+def _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter) -> Equilibrium:
+    """Dispatch to the catenary solver (imported here: it builds on this module)."""
+    from cdpm_env.model.statics_sag import solve_equilibrium_sag
+
+    cw = float(cable_weight_N_per_mm)
+    if not (np.isfinite(cw) and cw > 0):
+        raise ValueError(f"cable_weight_N_per_mm must be finite and >= 0, got {cable_weight_N_per_mm!r}")
+    if lay.radius_mm != 0.0:
+        raise ValueError("cable_weight_N_per_mm > 0 needs pulley_radius_mm = 0 (the catenary "
+                         "leaving a pulley of finite radius is not modelled)")
+    if P0 is not None:
+        P0 = np.asarray(P0, dtype=np.float64)
+        if P0.shape not in ((2,), (l0.shape[0], 2)) or not np.all(np.isfinite(P0)):
+            raise ValueError(f"P0 must be finite with shape ({l0.shape[0]}, 2) or (2,), got {P0.shape}")
+    return solve_equilibrium_sag(lay.anchors_mm, l0, EA, w, cw, P0, tol_N, max_iter=max_iter)

@@ -52,7 +52,9 @@ class RigResult:
     command_mm (n, m) the drive lengths executed; free_length_mm (n, m) the true unstretched
     effector-side lengths l0 = c + dl + delta; position_mm (n, 2) the true attained position;
     measured_mm (n, 2) position + sensor noise (NaN when ``measure=False``); tensions_N (n, m);
-    slack (n, m) bool; ok (n,) bool; messages: tuple of n strings, "" for rows that are ok.
+    slack (n, m) bool; ok (n,) bool; messages: tuple of n strings, "" for rows that are ok;
+    sag_mm (n, m): each cable's largest distance from its chord when the truth has heavy cables
+    (``cable_mass_kg_per_m`` > 0), else None.
     """
 
     command_mm: np.ndarray
@@ -63,6 +65,7 @@ class RigResult:
     slack: np.ndarray
     ok: np.ndarray
     messages: tuple
+    sag_mm: np.ndarray | None = None
 
 
 def _seed_sequences(truth_seed: Any) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
@@ -190,7 +193,10 @@ class Rig:
         if np.any(l0 <= 0):
             row = int(np.argwhere(l0 <= 0)[0, 0])
             raise ValueError(f"commands_mm row {row} gives a non-positive free length")
-        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm)
+        eq = statics.solve_equilibrium(
+            t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm,
+            cable_weight_N_per_mm=t.cable_weight_N_per_mm,
+        )
         return eq, l0
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
@@ -219,6 +225,7 @@ class Rig:
         Every row counts as one measurement when ``measure`` is True."""
         c = self._validate(commands_mm)
         n = c.shape[0]
+        sag = None
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
@@ -227,6 +234,7 @@ class Rig:
             delta, new_state = play_operator(c, self._half_width, self._play)
             eq, l0 = self._equilibrium(c, delta)
             P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
+            sag = eq.sag_mm
             what = "no equilibrium found"
         else:
             P, T, slack, conv, l0, new_state = self._run_dynamic(c)
@@ -253,7 +261,7 @@ class Rig:
             self.measurements += n
         else:
             measured = np.full((n, 2), np.nan)
-        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages))
+        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), sag)
 
     def _kinematic(self, c: np.ndarray):
         t = self.truth

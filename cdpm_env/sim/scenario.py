@@ -19,6 +19,8 @@ li2023's)::
     pulley_radius_mm = 0.0           # 0: exit point fixed (Eq. 1)
     drive_segment_mm = 1500.0        # cable between pulley and drive (friction play width); optional
     damping_N_s_per_mm = 0.03        # cable damping, dynamic fidelity only; optional
+    cable_mass_kg_per_m = 0.0        # cable mass per metre; > 0: sagging cables (Irvine's
+                                     # elastic catenary, cdpm_env.model.catenary); optional
     [sensor]
     noise_sigma_mm = 0.16            # Gaussian measurement noise per axis
 
@@ -49,7 +51,7 @@ import numpy as np
 import tomllib
 
 from cdpm_env.model.friction import half_width_mm
-from cdpm_env.model.mechanism import Mechanism, check_table_keys, weight_of
+from cdpm_env.model.mechanism import GRAVITY_M_S2, Mechanism, check_table_keys, weight_of
 
 TOP_KEYS = ("name", "description", "mechanism", "truth", "sensor")
 TRUTH_KEYS = (
@@ -60,12 +62,14 @@ TRUTH_KEYS = (
     "pulley_radius_mm",
     "drive_segment_mm",
     "damping_N_s_per_mm",
+    "cable_mass_kg_per_m",
 )
 SENSOR_KEYS = ("noise_sigma_mm",)
 EA_REL_SIGMA_MAX = 0.25
 #: Keys beyond DESIGN.md's schema take these defaults when a file leaves them out, so a scenario
 #: written to the published schema loads as it is (the shipped files state every key).
-TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03}
+TRUTH_DEFAULTS = {"drive_segment_mm": 1500.0, "damping_N_s_per_mm": 0.03,
+                  "cable_mass_kg_per_m": 0.0}
 
 
 def toml_value(v: Any) -> str:
@@ -115,6 +119,7 @@ class TruthSpec:
     pulley_radius_mm: float
     drive_segment_mm: float
     damping_N_s_per_mm: float
+    cable_mass_kg_per_m: float = 0.0
 
     def __post_init__(self) -> None:
         vals = _check_table("[truth]", {k: getattr(self, k) for k in TRUTH_KEYS}, TRUTH_KEYS)
@@ -176,6 +181,9 @@ class Scenario:
             if np.any(d <= self.truth.pulley_radius_mm):
                 raise ValueError("[truth] pulley_radius_mm must be smaller than the anchors' "
                                  "distance to the home pose")
+        if self.truth.cable_mass_kg_per_m > 0 and self.truth.pulley_radius_mm > 0:
+            raise ValueError("[truth] cable_mass_kg_per_m > 0 needs pulley_radius_mm = 0 (a "
+                             "sagging cable leaving a pulley of finite radius is not modelled)")
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Scenario):
@@ -248,7 +256,8 @@ class RigTruth:
     Arrays are read-only float64. ``anchors_mm`` (m, 2) true exit points, ``zero_length_mm`` (m,)
     zero-length errors dl_i (free length = command + dl + friction shift), ``EA_N`` (m,) true
     stiffness, ``friction_N`` (m,) pulley friction, and the scalars ``pulley_radius_mm``,
-    ``drive_segment_mm``, ``damping_N_s_per_mm``, ``noise_sigma_mm``, ``mass_kg``.
+    ``drive_segment_mm``, ``damping_N_s_per_mm``, ``noise_sigma_mm``, ``mass_kg``,
+    ``cable_mass_kg_per_m`` (0: massless straight cables).
     """
 
     anchors_mm: np.ndarray
@@ -260,6 +269,7 @@ class RigTruth:
     damping_N_s_per_mm: float
     noise_sigma_mm: float
     mass_kg: float
+    cable_mass_kg_per_m: float = 0.0
 
     def __post_init__(self) -> None:
         for k in ("anchors_mm", "zero_length_mm", "EA_N", "friction_N"):
@@ -279,6 +289,11 @@ class RigTruth:
     @property
     def weight_N(self) -> np.ndarray:
         return weight_of(self.mass_kg)
+
+    @property
+    def cable_weight_N_per_mm(self) -> float:
+        """Weight of the cables per mm of unstretched length, N/mm (0: massless cables)."""
+        return self.cable_mass_kg_per_m * GRAVITY_M_S2 * 1e-3
 
     @property
     def friction_half_width_mm(self) -> np.ndarray:
@@ -319,6 +334,7 @@ def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
         damping_N_s_per_mm=spec.damping_N_s_per_mm,
         noise_sigma_mm=scenario.sensor.noise_sigma_mm,
         mass_kg=mech.mass_kg,
+        cable_mass_kg_per_m=spec.cable_mass_kg_per_m,
     )
 
 
