@@ -242,7 +242,7 @@ def solve_equilibrium_sag(
     if P0 is None:  # the straight-cable equilibrium: within millimetres, and 20x cheaper
         from cdpm_env.model.statics import solve_equilibrium
 
-        start = solve_equilibrium(a, l0, EA, W, tol_N=1e-6).position_mm
+        start = solve_equilibrium(a, l0, EA, W, tol_N=1e-3).position_mm
     else:
         start = np.broadcast_to(np.asarray(P0, dtype=np.float64), (n, 2))
     tol = max(float(tol_N), 32.0 * EPS * float(EA.sum()))

@@ -270,6 +270,9 @@ class DynamicSimulator:
         gravity: bool = True,
         damping_rate: str = "stretch",
         omega_dt_max: float = 0.25,
+        chain_segments: int = 4,
+        chain_damping_per_s: float = 20.0,
+        chain_omega_dt_max: float = 1.5,
     ) -> None:
         self.truth = truth
         anchors = np.asarray(truth.anchors_mm, dtype=np.float64)
@@ -340,8 +343,50 @@ class DynamicSimulator:
         self.omega_max_rad_s = float(math.sqrt(omega2))
         self.n_inner = max(1, math.ceil(self.omega_max_rad_s * self.dt_s / float(omega_dt_max)))
         self._dt_inner = self.dt_s / self.n_inner
+        #: heavy cables (``truth.cable_mass_kg_per_m`` > 0): chains of point masses
+        #: (:mod:`cdpm_env.sim.cable_chain`), else None (straight massless cables, unchanged)
+        self.chains = None
+        mu = float(getattr(truth, "cable_mass_kg_per_m", 0.0) or 0.0)
+        if mu > 0.0:
+            self._build_chains(mu, chain_segments, chain_damping_per_s, chain_omega_dt_max,
+                               body_damping_N_s_per_mm, omega_dt_max)
         self._dl = self.zero_length_mm.tolist()
         self.reset()
+
+    def _build_chains(self, mu, n_segments, node_damping, chain_omega_dt_max, body_damping,
+                      omega_dt_max) -> None:
+        from cdpm_env.sim.cable_chain import CableChains
+
+        if self.forces.radius != 0.0 or not self.forces.plain or self._creep_law is not None:
+            raise ValueError("cable_mass_kg_per_m > 0 needs pulley radius 0, no series "
+                             "compliance and no creep in the dynamic fidelity")
+        self.chains = CableChains(
+            self.space, self.body, self.anchors_mm, self.EA_N, mu, n_segments=n_segments,
+            node_damping_per_s=node_damping, damping_N_s_per_mm=self.damping_N_s_per_mm,
+            body_damping_N_s_per_mm=body_damping, platform_mass_kg=self.mass_kg,
+        )
+        # the cable forces reach the end-effector through the chains: default velocity update
+        self.body.velocity_func = pymunk.Body.update_velocity
+        self._chain_omega_dt_max = float(chain_omega_dt_max)
+        self._platform_inner = self.n_inner
+        self._chain_ref = None
+
+    def _chain_lengths(self, l0: list, exact: bool) -> None:
+        """Free lengths into the chains: re-discretised (equal segments, stiffness, masses, and
+        the number of pymunk steps per substep from the chains' axial frequency) when ``exact``
+        or when a length moved by more than 0.5 % since; otherwise (ramps) the drive pays the
+        change out into the segment at the exit point (:meth:`CableChains.pay_out`)."""
+        ch = self.chains
+        ref = self._chain_ref
+        if exact or ref is None or any(abs(l0[i] - ref[i]) > 5e-3 * ref[i] for i in range(self.m)):
+            ch.set_free_lengths(l0)
+            self._chain_ref = list(l0)
+            om = ch.omega_max_rad_s(l0)
+            self.n_inner = max(self._platform_inner,
+                               math.ceil(om * self.dt_s / self._chain_omega_dt_max))
+            self._dt_inner = self.dt_s / self.n_inner
+        else:
+            ch.pay_out(l0)
 
     # -- state ---------------------------------------------------------------------------------
     def reset(
@@ -376,6 +421,8 @@ class DynamicSimulator:
         if command_mm is not None:
             c = np.asarray(command_mm, dtype=np.float64).reshape(self.m).tolist()
             self._apply_command(c, continuous=False)
+            if self.chains is not None:
+                self.chains.place(p)  # the nodes on the catenary, at rest
         else:
             self.forces.l0 = [float("inf")] * self.m  # no command yet: cables slack
             self.forces.l0_rate = [0.0] * self.m
@@ -438,6 +485,8 @@ class DynamicSimulator:
         else:
             f.l0_rate = [0.0] * self.m
         f.l0 = new
+        if self.chains is not None:
+            self._chain_lengths(new, exact=not continuous)
         self._command = list(c)
 
     def _paid_out(self, c: list) -> list:
@@ -471,6 +520,8 @@ class DynamicSimulator:
 
     def _step(self) -> None:
         """One control substep of ``dt_s``: ``n_inner`` pymunk steps with the command held."""
+        if self.chains is not None:
+            self.chains.hold(self.forces.l0_rate, self.forces.stretch_rate)
         if self.n_inner == 1:
             self.space.step(self.dt_s)
         else:
@@ -484,7 +535,9 @@ class DynamicSimulator:
         """Estimated distance (mm) of the body from its rest position with the current free
         lengths: the Newton step |K^-1 F| of the static force balance plus the amplitude
         |v| / omega_min that the kinetic energy can still carry. inf if the stiffness is singular
-        (slack cables)."""
+        (slack cables). With heavy cables: :meth:`cdpm_env.sim.cable_chain.CableChains.rest_error_mm`."""
+        if self.chains is not None:
+            return self.chains.rest_error_mm(self.weight_N)
         p = self.body.position
         v = self.body.velocity
         _, F, K = self.forces.static_state(p.x, p.y)
@@ -538,8 +591,12 @@ class DynamicSimulator:
         v = self.body.velocity
         rows["position_mm"].append((p.x, p.y))
         rows["velocity_mm_s"].append((v.x, v.y))
-        rows["tensions_N"].append(list(self.forces.tensions))
-        rows["slack"].append(list(self.forces.slack))
+        if self.chains is None:
+            rows["tensions_N"].append(list(self.forces.tensions))
+            rows["slack"].append(list(self.forces.slack))
+        else:
+            rows["tensions_N"].append(self.chains.tensions_N())
+            rows["slack"].append(self.chains.slack())
         rows["free_length_mm"].append(list(self.forces.l0))
         rows["command_mm"].append(list(self._command))
         rows["time_s"].append(self.time_s)

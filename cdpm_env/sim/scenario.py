@@ -284,7 +284,8 @@ class Scenario:
             raise ValueError("[truth] drum_eccentricity_mm must be smaller than [mechanism] "
                              "drum_radius_mm")
         if self.truth.cable_mass_kg_per_m > 0:  # the catenary is solved without these
-            for key in ("pulley_radius_mm", "routing_length_mm", "frame_stiffness_N_per_mm"):
+            for key in ("pulley_radius_mm", "routing_length_mm", "frame_stiffness_N_per_mm",
+                        "creep_ratio"):
                 if getattr(self.truth, key) > 0:
                     raise ValueError(f"[truth] cable_mass_kg_per_m > 0 needs {key} = 0 (a "
                                      "sagging cable with it is not modelled)")

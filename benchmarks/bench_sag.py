@@ -1,0 +1,123 @@
+"""Speed of the heavy-cable (sag) physics on the ``large`` scenario, in both fidelities.
+
+    OPENBLAS_NUM_THREADS=1 python -m benchmarks.bench_sag [--n 100000] [--repeats 3]
+
+1. Quasi-static: equilibria per second of :func:`cdpm_env.model.statics.solve_equilibrium` with
+   ``cable_weight_N_per_mm`` > 0 (Irvine's elastic catenary) on the truth of ``large`` seed 0
+   (exit-point errors 2 mm, zero-length errors 1 mm, EA 1.5e5 N +- 5 %, 2 mm steel rope of
+   13.8 g/m, 10 kg), nominal pretension commands for ``--n`` points uniform in
+   +-3000 x +-1800 mm (90 % of the frame width; a few cables slack near the edges), 1e-9 N
+   (floored at 32 eps sum EA), best of ``--repeats``; and the straight solver on the same
+   problem for comparison.
+2. pymunk: the paper's circle (x = 200 sin(0.8 pi t), y = 200 cos(0.8 pi t), 51 samples of
+   0.05 s, ramped, 1 ms control steps) at the centre of the ``large`` frame, each cable a chain
+   of N segments (N = 4, 8, 16): wall time, real-time factor, pymunk steps per control step, and
+   the distance of the settled end pose from the quasi-static catenary equilibrium.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from cdpm_env.model.statics import solve_equilibrium
+from cdpm_env.sim.dynamics import DynamicSimulator
+from cdpm_env.sim.scenario import draw_truth, load_scenario
+
+
+def problem(n: int, seed: int = 0):
+    sc = load_scenario("large")
+    truth = draw_truth(sc, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    P = np.column_stack([rng.uniform(-3000, 3000, n), rng.uniform(-1800, 1800, n)])
+    l0 = truth.free_length_from_command(sc.mechanism.nominal_command(P))
+    return sc, truth, l0
+
+
+def bench_statics(n: int, repeats: int) -> dict:
+    _, t, l0 = problem(n)
+    args = (t.anchors_mm, l0, t.EA_N, t.weight_N)
+    w = t.cable_weight_N_per_mm
+    solve_equilibrium(t.anchors_mm, l0[:1000], t.EA_N, t.weight_N, cable_weight_N_per_mm=w)
+    best_sag = best_straight = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        eq = solve_equilibrium(*args, cable_weight_N_per_mm=w)
+        best_sag = min(best_sag, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        eq0 = solve_equilibrium(*args)
+        best_straight = min(best_straight, time.perf_counter() - t0)
+    d = np.hypot(*(eq.position_mm - eq0.position_mm).T)
+    return {
+        "n": n,
+        "sag_equilibria_per_s": n / best_sag,
+        "straight_equilibria_per_s": n / best_straight,
+        "converged_fraction": float(eq.converged.mean()),
+        "iterations": eq.iterations,
+        "sag_median_mm": float(np.median(eq.sag_mm)),
+        "slack_fraction": float(eq.slack.mean()),
+        "pose_shift_median_mm": float(np.median(d)),
+        "pose_shift_max_mm": float(d.max()),
+    }
+
+
+def bench_chain(n_segments: int, repeats: int) -> dict:
+    sc = load_scenario("large")
+    truth = draw_truth(sc, np.random.default_rng(0))
+    tt = np.arange(51) * 0.05
+    P = np.column_stack([200 * np.sin(0.8 * np.pi * tt), 200 * np.cos(0.8 * np.pi * tt)])
+    c = sc.mechanism.nominal_command(P)
+    sim = DynamicSimulator(truth, truth.mass_kg, chain_segments=n_segments)
+    walls = []
+    for _ in range(repeats):
+        sim.reset(position_mm=P[0], command_mm=c[0])
+        sim.settle(c[:1], max_s=3.0, tol_mm=1e-4)
+        t0 = time.perf_counter()
+        sim.run(c, period_s=0.05)
+        walls.append(time.perf_counter() - t0)
+    inner = sim.n_inner
+    end = sim.settle(c[-1:], max_s=5.0, tol_mm=1e-5)
+    eq = solve_equilibrium(truth.anchors_mm, end.free_length_mm, truth.EA_N, truth.weight_N,
+                           cable_weight_N_per_mm=truth.cable_weight_N_per_mm)
+    med = statistics.median(walls)
+    return {
+        "n_segments": n_segments,
+        "wall_median_s": med,
+        "x_real_time_median": 51 * 0.05 / med,
+        "x_real_time_best": 51 * 0.05 / min(walls),
+        "pymunk_steps_per_ms": inner,
+        "rest_vs_catenary_mm": float(np.hypot(*(end.position_mm[0] - eq.position_mm[0]))),
+        "sag_rel_error_max": float(np.max(np.abs(sim.chains.sag_mm() / eq.sag_mm[0] - 1.0))),
+        "settled": bool(end.settled[0]),
+    }
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    s = bench_statics(args.n, args.repeats)
+    print(
+        f"quasi-static, large, {s['n']} points: sag {s['sag_equilibria_per_s']:.3g} equilibria/s "
+        f"(straight {s['straight_equilibria_per_s']:.3g}/s), converged {s['converged_fraction']:.4f}, "
+        f"{s['iterations']} iterations max; median sag {s['sag_median_mm']:.2f} mm, slack cables "
+        f"{100 * s['slack_fraction']:.1f} %, pose shift by sag median {s['pose_shift_median_mm']:.3f} "
+        f"mm, max {s['pose_shift_max_mm']:.2f} mm"
+    )
+    for N in (4, 8, 16):
+        r = bench_chain(N, args.repeats)
+        print(
+            f"pymunk chain N = {N}: circle 2.55 s in {r['wall_median_s'] * 1e3:.0f} ms -> "
+            f"{r['x_real_time_median']:.1f}x real time (best {r['x_real_time_best']:.1f}x), "
+            f"{r['pymunk_steps_per_ms']} pymunk steps per ms; settled end pose vs catenary "
+            f"{r['rest_vs_catenary_mm']:.2e} mm, sag error {100 * r['sag_rel_error_max']:.2f} % "
+            f"(settled: {r['settled']})"
+        )
+
+
+if __name__ == "__main__":
+    main()

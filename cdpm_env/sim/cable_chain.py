@@ -1,0 +1,332 @@
+"""Heavy cables in pymunk: each cable a chain of N elastic segments with distributed mass.
+
+The dynamic counterpart of Irvine's elastic catenary (:mod:`cdpm_env.model.catenary`), the
+lumped-mass cable model of cable dynamics (Irvine 1981, Section 4; for CDPRs e.g. Kozak et al.
+2006): cable i of unstretched length L0_i, axial stiffness EA_i and mass mu per metre is cut into
+``n_segments`` = N equal segments. Each segment is a pymunk ``DampedSpring`` of rest length L0/N and
+stiffness N EA / L0 (N springs in series give EA / L0); the N - 1 inner nodes are point masses
+``mu L0 / N`` (pymunk bodies with infinite moment); the half segment at each end goes to the end
+point: the exit point's half is carried by the frame, the end-effector's half is added to the
+end-effector body. At rest the nodes lie on the elastic catenary to O(1/N^2) (the funicular
+polygon of the lumped weights), and the end-effector feels the catenary's end force.
+
+When the command moves, the free length changes. While a command is held (and whenever it has
+moved by more than 0.5 % of L0) the chain is re-discretised: every segment's rest length and
+stiffness and every node's mass follow ``L0 / N`` (exact at rest; in motion a small
+redistribution of momentum). Between those, during ramps, the drive pays the change out into
+the first segment, at the exit point.
+
+Segments are Chipmunk's linear springs, computed in C (a Python callback per segment and substep
+would cost more than the whole step): at rest every segment of a hanging chain is in tension, so
+a tension-only clip would never act there; in violent transients a segment may push briefly.
+Damping (none of it moves a rest position), all of it Chipmunk dampers (zero-stiffness
+``DampedSpring``, implicit and exact for a constant velocity), so that no Python runs inside a
+pymunk step:
+
+- the cable's Kelvin-Voigt damping c of the straight model acts on the end-effector along each
+  chord on the stretch rate, ``-c (d chord/dt - d L0/dt) u``: a damper from a kinematic body
+  at the exit point, which moves along the chord at ``d L0/dt`` during each control step
+  (:meth:`CableChains.hold`), to the end-effector; so the end-effector's modes are damped as
+  with straight cables. It is not put into the segments: N dampers N c between node masses of
+  grams have ``c dt / m`` >> 1, and Chipmunk's implicit damping then cancels every spring
+  impulse within its step (the chain locks instead of relaxing);
+- the segments carry a small damping ``2 zeta sqrt(k_seg m_node)`` (zeta = ``axial_zeta``, 0.1)
+  of the axial node modes;
+- the solver makes one pass per step (``space.iterations = 1``): no constraint is rigid;
+- each node has an isotropic drag ``node_damping_per_s * m_node`` (two dampers towards static
+  points far away along x and y), which damps the chains' transverse vibrations; with
+  ``body_damping_N_s_per_mm`` the end-effector gets the same kind of drag.
+
+Stability: the explicit spring forces need omega h < 2 for the axial node mode
+``omega = 2 sqrt(k_seg / m_node) = 2 N sqrt(EA / mu) / L0``; the simulator splits each 1 ms
+control step into enough pymunk steps (:meth:`CableChains.omega_max_rad_s`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymunk
+
+#: newtons to pymunk force units (kg*mm/s^2), as in :mod:`cdpm_env.sim.dynamics`
+N_TO_PYMUNK = 1000.0
+_REST_LENGTH = pymunk.DampedSpring.rest_length
+_STIFFNESS = pymunk.DampedSpring.stiffness
+_DAMPING = pymunk.DampedSpring.damping
+_MASS = pymunk.Body.mass
+
+
+class CableChains:
+    """m chains of ``n_segments`` springs from the exit points to ``platform`` in ``space``.
+
+    ``anchors_mm`` (m, 2), ``EA_N`` (m,), ``mass_kg_per_m`` (> 0), ``damping_N_s_per_mm`` the
+    cable damping c, ``node_damping_per_s`` the nodes' velocity damping rate, ``platform_mass_kg``
+    the end-effector's own mass (the chains add their end halves to it).
+    """
+
+    def __init__(
+        self,
+        space: pymunk.Space,
+        platform: pymunk.Body,
+        anchors_mm: np.ndarray,
+        EA_N: np.ndarray,
+        mass_kg_per_m: float,
+        *,
+        n_segments: int = 4,
+        node_damping_per_s: float = 20.0,
+        axial_zeta: float = 0.1,
+        damping_N_s_per_mm: float = 0.0,
+        body_damping_N_s_per_mm: float = 0.0,
+        platform_mass_kg: float,
+    ) -> None:
+        if isinstance(n_segments, bool) or int(n_segments) != n_segments or n_segments < 2:
+            raise ValueError(f"n_segments must be an integer >= 2, got {n_segments!r}")
+        if not (math.isfinite(mass_kg_per_m) and mass_kg_per_m > 0):
+            raise ValueError(f"cable_mass_kg_per_m must be > 0, got {mass_kg_per_m!r}")
+        if not (math.isfinite(node_damping_per_s) and node_damping_per_s >= 0):
+            raise ValueError(f"node_damping_per_s must be >= 0, got {node_damping_per_s!r}")
+        a = np.asarray(anchors_mm, dtype=np.float64)
+        self.m = m = a.shape[0]
+        self.N = N = int(n_segments)
+        self.anchors_mm = a
+        self.EA = np.broadcast_to(np.asarray(EA_N, dtype=np.float64), (m,)).copy()
+        self.mu_kg_per_mm = float(mass_kg_per_m) * 1e-3
+        self.zeta = float(axial_zeta)
+        self.gamma = float(node_damping_per_s)
+        self.c = float(damping_N_s_per_mm)
+        self.platform = platform
+        self.platform_mass_kg = float(platform_mass_kg)
+        # every constraint is a soft spring or damper: one solver pass per step suffices (each
+        # damper's impulse is its exact exponential decay), four times cheaper than the default 10
+        space.iterations = 1
+        self.nodes: list[list[pymunk.Body]] = []
+        self.springs: list[list[pymunk.DampedSpring]] = []
+        static = space.static_body
+        for i in range(m):
+            nodes = []
+            for _ in range(N - 1):
+                b = pymunk.Body(1.0, float("inf"))
+                b.position = (float(a[i, 0]), float(a[i, 1]))
+                nodes.append(b)
+            space.add(*nodes)
+            # spring j joins point j (0 = exit point) to point j + 1 (N = end-effector)
+            ends = [(static, (float(a[i, 0]), float(a[i, 1])))]
+            ends += [(b, (0.0, 0.0)) for b in nodes]
+            ends += [(platform, (0.0, 0.0))]
+            springs = []
+            for j in range(N):
+                (b1, p1), (b2, p2) = ends[j], ends[j + 1]
+                s = pymunk.DampedSpring(b1, b2, p1, p2, 1.0, 0.0, 0.0)
+                springs.append(s)
+            space.add(*springs)
+            self.nodes.append(nodes)
+            self.springs.append(springs)
+        self.drags = [[self._drag_pair(space, b, 0.0) for b in nodes] for nodes in self.nodes]
+        cb = float(body_damping_N_s_per_mm) * N_TO_PYMUNK
+        if cb > 0:
+            self._drag_pair(space, platform, cb)
+        # the cable dampers of the end-effector, from kinematic bodies at the exit points
+        self.movers = []
+        self.dampers = []
+        for i in range(m):
+            k = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            k.position = (float(a[i, 0]), float(a[i, 1]))
+            d = pymunk.DampedSpring(k, platform, (0.0, 0.0), (0.0, 0.0), 0.0, 0.0,
+                                    self.c * N_TO_PYMUNK)
+            space.add(k, d)
+            self.movers.append(k)
+            self.dampers.append(d)
+        self.l0 = np.full(m, np.nan)
+        self._rates = [0.0] * m
+
+    @staticmethod
+    def _drag_pair(space, body, damping) -> tuple:
+        """Two zero-stiffness dampers from ``body`` to static points 1e9 mm away along x and y:
+        an isotropic linear drag (the lines stay axis-parallel to 1e-6 rad)."""
+        out = []
+        for far in ((1e9, 0.0), (0.0, 1e9)):
+            d = pymunk.DampedSpring(space.static_body, body, far, (0.0, 0.0), 0.0, 0.0, damping)
+            space.add(d)
+            out.append(d)
+        return tuple(out)
+
+    def hold(self, l0_rate_mm_s, stretch_rate: bool = True) -> None:
+        """Before each control step: the kinematic bodies move along their chords (towards the
+        end-effector) at the free lengths' rate (stretch-rate damping; at rest when
+        ``stretch_rate`` is False: damping of d chord/dt). Only when the rates change (at the
+        start of each ramp period and when it ends) are they put back on the exit points and
+        given the new velocity: within a 50 ms period they drift a few mm along the chord, which
+        turns the damper's line by ~1e-3 rad."""
+        rates = list(l0_rate_mm_s) if stretch_rate else [0.0] * self.m
+        if all(abs(r - q) <= 1e-6 * (1.0 + abs(q)) for r, q in zip(rates, self._rates)):
+            return  # the same ramp (its rate differs only by the roundoff of dl0 / dt)
+        self._rates = rates
+        p = self.platform.position
+        for i, k in enumerate(self.movers):
+            ax, ay = self.anchors_mm[i]
+            k.position = (ax, ay)
+            r = rates[i]
+            if r != 0.0:
+                dx, dy = p.x - ax, p.y - ay
+                d = math.hypot(dx, dy)
+                k.velocity = (r * dx / d, r * dy / d)
+            else:
+                k.velocity = (0.0, 0.0)
+
+    def set_free_lengths(self, l0_mm) -> None:
+        """Rest length L0/N, stiffness N EA/L0 and axial damping 2 zeta sqrt(k m) of every
+        segment, node mass mu L0/N (and the nodes' drag); the end-effector carries its mass plus
+        the chains' end halves. (Properties are set through their setters directly: pymunk's
+        per-attribute check would cost more than the pymunk steps.)"""
+        N = self.N
+        extra = 0.0
+        rest, stiff, damp = _REST_LENGTH.fset, _STIFFNESS.fset, _DAMPING.fset
+        mass = _MASS.fset
+        for i, L in enumerate(l0_mm):
+            L = float(L)
+            seg = L / N
+            k = self.EA[i] / seg * N_TO_PYMUNK
+            mnode = self.mu_kg_per_mm * seg
+            dmp = 2.0 * self.zeta * math.sqrt(k * mnode)
+            for s in self.springs[i]:
+                rest(s, seg)
+                stiff(s, k)
+                damp(s, dmp)
+            for b in self.nodes[i]:
+                mass(b, mnode)
+            extra += 0.5 * mnode
+            self.l0[i] = L
+            d = self.gamma * mnode
+            for dx, dy in self.drags[i]:
+                damp(dx, d)
+                damp(dy, d)
+        mass(self.platform, self.platform_mass_kg + extra)
+
+    def pay_out(self, l0_mm) -> None:
+        """During a ramp: the change of each free length since the last
+        :meth:`set_free_lengths` goes into the first segment (at the exit point, where the drive
+        pays the cable out); its stiffness and the masses stay until the next re-discretisation
+        (a change below 0.5 % of L0, see the simulator). The rest length is set through the
+        property's setter directly: pymunk's attribute check costs more than the step."""
+        setter = _REST_LENGTH.fset
+        N = self.N
+        for i in range(self.m):
+            setter(self.springs[i][0], float(l0_mm[i]) - (N - 1) * (self.l0[i] / N))
+
+    def omega_max_rad_s(self, l0_mm) -> float:
+        """Highest axial frequency 2 sqrt(k_seg / m_node) = 2 N sqrt(EA / mu) / L0 over cables."""
+        l0 = np.asarray(l0_mm, dtype=np.float64)
+        k = self.N * self.EA / l0 * N_TO_PYMUNK
+        mn = self.mu_kg_per_mm * l0 / self.N
+        return float(np.max(2.0 * np.sqrt(k / mn)))
+
+    # -- state ---------------------------------------------------------------------------------
+    def place(self, platform_mm) -> None:
+        """Put the nodes on the elastic catenary of the current free lengths between the exit
+        points and ``platform_mm`` (:func:`cdpm_env.model.catenary.solve_cable_forces`), at rest.
+        """
+        from cdpm_env.model import catenary
+
+        P = np.asarray(platform_mm, dtype=np.float64).reshape(2)
+        x = self.anchors_mm[:, 0] - P[0]
+        y = self.anchors_mm[:, 1] - P[1]
+        w = self.mu_kg_per_mm * 9.81
+        f = catenary.solve_cable_forces(x, y, self.l0, self.EA, w)
+        frac = 1.0 - np.arange(1, self.N) / self.N  # node j (from the exit) is at s = L0 (1 - j/N)
+        px, py = catenary.cable_points_mm(f.H_N, f.V_N, self.l0, self.EA, w, frac)
+        for i in range(self.m):
+            for j, b in enumerate(self.nodes[i]):
+                b.position = (float(P[0] + px[i, j]), float(P[1] + py[i, j]))
+                b.velocity = (0.0, 0.0)
+
+    def node_positions_mm(self) -> np.ndarray:
+        """(m, N + 1, 2): exit point, inner nodes, end-effector of every chain."""
+        p = self.platform.position
+        out = np.empty((self.m, self.N + 1, 2))
+        out[:, 0] = self.anchors_mm
+        for i in range(self.m):
+            for j, b in enumerate(self.nodes[i]):
+                q = b.position
+                out[i, j + 1] = (q.x, q.y)
+        out[:, -1] = (p.x, p.y)
+        return out
+
+    def spring_tensions_N(self) -> list:
+        """Spring force of each chain's last segment (the static pull on the end-effector), N."""
+        out = []
+        p = self.platform.position
+        for i in range(self.m):
+            s = self.springs[i][-1]
+            q = s.a.position
+            d = math.hypot(p.x - q.x, p.y - q.y)
+            out.append((d - s.rest_length) * s.stiffness / N_TO_PYMUNK)
+        return out
+
+    def tensions_N(self) -> list:
+        """Tension at the end-effector of each cable: last segment's spring force plus the
+        cable damping c times the stretch rate, clipped at 0, N."""
+        p = self.platform.position
+        v = self.platform.velocity
+        out = []
+        for T, k in zip(self.spring_tensions_N(), self.movers):
+            q = k.position
+            dx, dy = p.x - q.x, p.y - q.y
+            d = math.hypot(dx, dy)
+            rate = ((v.x - k.velocity.x) * dx + (v.y - k.velocity.y) * dy) / d
+            out.append(max(T + self.c * rate, 0.0))
+        return out
+
+    def slack(self) -> list:
+        """Per chain: the free length is at least the chord (the straight model's slack)."""
+        p = self.platform.position
+        return [bool(self.l0[i] >= math.hypot(self.anchors_mm[i, 0] - p.x,
+                                              self.anchors_mm[i, 1] - p.y))
+                for i in range(self.m)]
+
+    def sag_mm(self) -> np.ndarray:
+        """(m,) largest distance of a chain node from the chord."""
+        pts = self.node_positions_mm()
+        a = pts[:, :1]
+        chord = pts[:, -1:] - a
+        L = np.hypot(chord[..., 0], chord[..., 1])
+        rel = pts - a
+        d = np.abs(rel[..., 0] * chord[..., 1] - rel[..., 1] * chord[..., 0]) / L
+        return d.max(axis=1)
+
+    def rest_error_mm(self, weight_N) -> float:
+        """Estimated distance from rest: the end-effector's Newton distance |F| / k_min (F the
+        net force of the last segments and gravity, k_min the smallest eigenvalue of
+        sum EA/L0 u u^T) plus, over all bodies, |v| / omega_1 (omega_1 the lowest transverse
+        frequency pi / L0 sqrt(T / mu) of the chains)."""
+        p = self.platform.position
+        # gravity on the end-effector and on the chains' end halves it carries
+        scale = self.platform.mass / self.platform_mass_kg
+        fx = float(weight_N[0]) * scale
+        fy = float(weight_N[1]) * scale
+        K = np.zeros((2, 2))
+        T = self.spring_tensions_N()
+        om = math.inf
+        for i in range(self.m):
+            b = self.springs[i][-1].a
+            dx = b.position.x - p.x
+            dy = b.position.y - p.y
+            d = math.hypot(dx, dy)
+            ux, uy = dx / d, dy / d
+            fx += T[i] * ux
+            fy += T[i] * uy
+            k = self.EA[i] / self.l0[i]
+            K += k * np.array([[ux * ux, ux * uy], [ux * uy, uy * uy]])
+            om = min(om, math.pi / self.l0[i] * math.sqrt(max(T[i], 1e-3) / self.mu_kg_per_mm
+                                                          * N_TO_PYMUNK))
+        kmin = float(np.linalg.eigvalsh(K)[0])
+        if not kmin > 0:
+            return math.inf
+        vmax = math.hypot(*self.platform.velocity)
+        for nodes in self.nodes:
+            for b in nodes:
+                vmax = max(vmax, math.hypot(*b.velocity))
+        return math.hypot(fx, fy) / kmin + vmax / om
+
+
+__all__ = ["CableChains"]
