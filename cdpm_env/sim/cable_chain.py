@@ -73,7 +73,7 @@ class CableChains:
         EA_N: np.ndarray,
         mass_kg_per_m: float,
         *,
-        n_segments: int = 4,
+        n_segments: int = 8,
         node_damping_per_s: float = 20.0,
         axial_zeta: float = 0.1,
         damping_N_s_per_mm: float = 0.0,

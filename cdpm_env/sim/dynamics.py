@@ -270,7 +270,7 @@ class DynamicSimulator:
         gravity: bool = True,
         damping_rate: str = "stretch",
         omega_dt_max: float = 0.25,
-        chain_segments: int = 4,
+        chain_segments: int = 8,
         chain_damping_per_s: float = 20.0,
         chain_omega_dt_max: float = 1.5,
     ) -> None:
