@@ -62,7 +62,7 @@ def test_span_flexibility_is_the_finite_difference_jacobian():
     L0 = rng.uniform(1000, 9000, 40)
     # both branches: V and V + w L0 of one sign, and of opposite signs (low point inside)
     V = np.concatenate([rng.uniform(-200, 200, 30), -W_STEEL * L0[30:] * rng.uniform(0.2, 0.8, 10)])
-    x, y, cxx, cxy, cyy = catenary.span_and_flexibility(H, V, L0, EA_STEEL, W_STEEL)
+    _, _, cxx, cxy, cyy = catenary.span_and_flexibility(H, V, L0, EA_STEEL, W_STEEL)
     for k, (dH, dV) in enumerate([(1e-5, 0.0), (0.0, 1e-5)]):
         xp, yp = catenary.catenary_span(H + dH, V + dV, L0, EA_STEEL, W_STEEL)
         xm, ym = catenary.catenary_span(H - dH, V - dV, L0, EA_STEEL, W_STEEL)

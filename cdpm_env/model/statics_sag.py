@@ -13,13 +13,20 @@ transform, convex, and the end-effector potential ``sum_i U_i(a_i - P) - W . P``
 Its Hessian is the tangent stiffness ``K = sum_i C_i^-1`` (C_i the 2 x 2 flexibility of cable i,
 symmetric positive definite), so dF/dP = -K.
 
-Solver (nested Newton, batched over points and cables, no loop over either):
+Solver (batched over points and cables, no loop over either):
 
-- inner: the cable forces at the current P by :func:`cdpm_env.model.catenary.newton_forces`,
-  warm-started from the previous forces plus their linear change ``-C_i^-1 dP``;
-- outer: ``dP = (K + mu I)^-1 F`` with ``mu = |F| / 200 mm`` (as in the straight solver), and a
-  backtracking line search on |F| (the Newton direction descends |F|^2 since K is the exact
-  Jacobian).
+- start: the straight-cable equilibrium of the same free lengths (:mod:`cdpm_env.model.statics`,
+  to 1e-3 N: within millimetres, and five times cheaper than this solve), with the cable forces
+  of :func:`cdpm_env.model.catenary.start_forces` there;
+- monolithic Newton on P and every (H_i, V_i) together (:func:`_monolithic`, the 2 x 2 Schur
+  complement), quadratically convergent from that start;
+- rows it has not converged within ``MONOLITHIC_ITER`` iterations get the nested Newton
+  (:func:`_solve_nested`): inner, the exact cable forces at each trial pose
+  (:func:`cdpm_env.model.catenary.newton_forces`, warm-started from the previous forces plus
+  their linear change ``-C_i^-1 dP``); outer, ``dP = (K + mu I)^-1 F`` with
+  ``mu = |F| / 200 mm`` (as in the straight solver) and a backtracking line search on |F| (the
+  Newton direction descends |F|^2 since K is the exact Jacobian); globally convergent by the
+  convexity above.
 
 Convergence: |F| <= max(tol_N, 32 eps sum EA), as in :mod:`cdpm_env.model.statics`; the inner
 force tolerance is a tenth of it per cable. Reported per cable: the tension at the end-effector
@@ -37,9 +44,7 @@ from cdpm_env.model.statics import (  # the straight solver's constants and its 
     CHUNK_ROWS,
     EPS,
     REG_LENGTH_MM,
-    START_STRAIN,
     Equilibrium,
-    trilateration,
 )
 
 #: iterations of the monolithic Newton before a row falls back to the nested one
@@ -47,10 +52,11 @@ MONOLITHIC_ITER = 12
 
 
 def _forces(ax, ay, px, py, L0, EA, w, H, V, tol_inner):
+    """Cable forces (H, V), flexibilities and converged flags at positions ``px``, ``py``."""
     x = ax - px[:, None]
     y = ay - py[:, None]
-    H, V, flex, ok, it = catenary.newton_forces(x, y, L0, EA, w, H, V, tol_inner)
-    return x, y, H, V, flex, ok
+    H, V, flex, ok, _ = catenary.newton_forces(x, y, L0, EA, w, H, V, tol_inner)
+    return H, V, flex, ok
 
 
 def _stiffness(flex):
@@ -152,7 +158,7 @@ def _solve_nested(a, L0, EA, w, W, P0, tol, max_iter):
     x0 = ax - px[:, None]
     y0 = ay - py[:, None]
     H, V = catenary.start_forces(x0, y0, L0, EA, w)
-    x, y, H, V, flex, inner_ok = _forces(ax, ay, px, py, L0, EA, w, H, V, tol_inner)
+    H, V, flex, inner_ok = _forces(ax, ay, px, py, L0, EA, w, H, V, tol_inner)
     Fx = H.sum(axis=1) + W[0]
     Fy = V.sum(axis=1) + W[1]
     fn = np.hypot(Fx, Fy)
@@ -186,7 +192,7 @@ def _solve_nested(a, L0, EA, w, W, P0, tol, max_iter):
             # warm start: q + dq/dP dP = q - C^-1 dP
             H0 = H[todo] - kxx[todo] * sx[:, None] - kxy[todo] * sy[:, None]
             V0 = V[todo] - kxy[todo] * sx[:, None] - kyy[todo] * sy[:, None]
-            _, _, tH, tV, tflex, tok = _forces(
+            tH, tV, tflex, tok = _forces(
                 ax, ay, px[todo] + sx, py[todo] + sy, L0[todo], EA, w, H0, V0, tol_inner
             )
             tFx = tH.sum(axis=1) + W[0]
