@@ -40,12 +40,11 @@ from __future__ import annotations
 import numpy as np
 
 from cdpm_env.model import catenary
-from cdpm_env.model.statics import (  # the straight solver's constants and its start
-    CHUNK_ROWS,
-    EPS,
-    REG_LENGTH_MM,
-    Equilibrium,
-)
+
+# the straight solver's constants (cdpm_env.model.statics, which imports this module)
+EPS = np.finfo(np.float64).eps
+REG_LENGTH_MM = 200.0
+CHUNK_ROWS = 8192
 
 #: iterations of the monolithic Newton before a row falls back to the nested one
 MONOLITHIC_ITER = 12
@@ -224,18 +223,18 @@ def solve_equilibrium_sag(
     EA_N: np.ndarray,
     weight_N: np.ndarray,
     cable_weight_N_per_mm: float,
-    P0: np.ndarray | None = None,
+    P0: np.ndarray,
     tol_N: float = 1e-9,
     *,
     max_iter: int = 60,
-) -> Equilibrium:
+) -> tuple:
     """Equilibria (n rows) of the end-effector on m elastic catenaries.
 
-    Arguments as :func:`cdpm_env.model.statics.solve_equilibrium` (already validated there), plus
-    ``cable_weight_N_per_mm`` (> 0), the cables' weight per mm of unstretched length. Returns an
-    :class:`Equilibrium` whose ``tensions_N`` are the tensions at the end-effector, ``slack``
-    marks cables at least as long (unstretched) as their chord, and ``sag_mm`` (n, m) holds each
-    cable's largest distance from its chord.
+    Arguments as :func:`cdpm_env.model.statics.solve_equilibrium` (validated there, which calls
+    this with ``cable_weight_N_per_mm`` > 0 and the start ``P0`` (n, 2) or (2,), by default the
+    straight-cable equilibrium). Returns ``(position_mm, tensions_N, slack, residual_N,
+    converged, iterations, sag_mm)``: the tensions at the end-effector, slack = the cable is at
+    least as long (unstretched) as its chord, sag = each cable's largest distance from its chord.
     """
     a = np.asarray(anchors_mm, dtype=np.float64)
     l0 = np.asarray(free_length_mm, dtype=np.float64)
@@ -245,12 +244,7 @@ def solve_equilibrium_sag(
     w = float(cable_weight_N_per_mm)
     if not (np.isfinite(w) and w > 0):
         raise ValueError(f"cable_weight_N_per_mm must be finite and > 0, got {w!r}")
-    if P0 is None:  # the straight-cable equilibrium: within millimetres, and 20x cheaper
-        from cdpm_env.model.statics import solve_equilibrium
-
-        start = solve_equilibrium(a, l0, EA, W, tol_N=1e-3).position_mm
-    else:
-        start = np.broadcast_to(np.asarray(P0, dtype=np.float64), (n, 2))
+    start = np.broadcast_to(np.asarray(P0, dtype=np.float64), (n, 2))
     tol = max(float(tol_N), 32.0 * EPS * float(EA.sum()))
     P = np.empty((n, 2))
     H = np.empty((n, m))
@@ -276,7 +270,7 @@ def solve_equilibrium_sag(
         res[~ok] = np.inf
     sag = np.where(ok[:, None], catenary.sag_mm(H, V, l0, EA, w, x, y), 0.0)
     conv = ok & inner & (res <= tol)
-    return Equilibrium(P, T, l0 >= chord, res, conv, iters, sag_mm=sag)
+    return P, T, l0 >= chord, res, conv, iters, sag
 
 
 __all__ = ["solve_equilibrium_sag"]
