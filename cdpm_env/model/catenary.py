@@ -144,7 +144,7 @@ def start_forces(x_mm, y_mm, L0_mm, EA_N, w_N_per_mm):
         T1 = np.sqrt(K / (2.0 * np.maximum(b, np.finfo(np.float64).tiny)))
     T2 = np.cbrt(K / (2.0 * a))
     T = np.maximum(np.minimum(T1, T2), np.maximum(-b / a, 0.0))
-    for _ in range(8):
+    for _ in range(5):
         f = a * T + b - K / (T * T)
         T = T - np.minimum(f, 0.0) / (a + 2.0 * K / (T * T * T))
     ux = np.where(c > 0, x / np.where(c > 0, c, 1.0), 0.0)

@@ -331,7 +331,7 @@ def solve_equilibrium(
 
 def _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter) -> Equilibrium:
     """Heavy cables: :func:`cdpm_env.model.statics_sag.solve_equilibrium_sag`, started at the
-    straight-cable equilibrium (to 1e-3 N: within millimetres, and five times cheaper)."""
+    straight-cable equilibrium (to 1e-2 N: within millimetres, and a fifth of the time)."""
     from cdpm_env.model.statics_sag import solve_equilibrium_sag
 
     cw = float(cable_weight_N_per_mm)
@@ -342,7 +342,7 @@ def _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter) -> 
                          "leaving a pulley of finite radius is not modelled)")
     n = l0.shape[0]
     if P0 is None:
-        P0 = solve_equilibrium(lay.anchors_mm, l0, EA, w, tol_N=1e-3).position_mm
+        P0 = solve_equilibrium(lay.anchors_mm, l0, EA, w, tol_N=1e-2).position_mm
     else:
         P0 = np.asarray(P0, dtype=np.float64)
         if P0.shape not in ((2,), (n, 2)) or not np.all(np.isfinite(P0)):

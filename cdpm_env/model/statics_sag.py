@@ -16,7 +16,7 @@ symmetric positive definite), so dF/dP = -K.
 Solver (batched over points and cables, no loop over either):
 
 - start: the straight-cable equilibrium of the same free lengths (:mod:`cdpm_env.model.statics`,
-  to 1e-3 N: within millimetres, and five times cheaper than this solve), with the cable forces
+  to 1e-2 N: within millimetres, and a fifth of the time), with the cable forces
   of :func:`cdpm_env.model.catenary.start_forces` there;
 - monolithic Newton on P and every (H_i, V_i) together (:func:`_monolithic`, the 2 x 2 Schur
   complement), quadratically convergent from that start;
@@ -74,60 +74,85 @@ def _monolithic(a, L0, EA, w, W, P0, tol, max_iter):
     step shortened to 90 % of the way to zero (its mismatch then carries over to the next step). Rows converge when |F| <= tol and every cable's force-equivalent mismatch
     |K_i g_i| <= tol / (10 m) (or |g_i| <= 16 eps L0). Returns P, H, V, converged, iterations."""
     n, m = L0.shape
-    ax, ay = a[:, 0], a[:, 1]
-    tq = 0.1 * tol / m
-    gtol2 = (16.0 * EPS * L0) ** 2
-    P = P0.copy()
-    H, V = catenary.start_forces(ax - P[:, 0:1], ay - P[:, 1:2], L0, EA, w)
+    # cable-major (m, n): the sums over cables are m - 1 contiguous vector additions
+    ax = a[:, 0:1]
+    ay = a[:, 1:2]
+    EAc = EA[:, None]
+    LT = np.ascontiguousarray(L0.T)
+    tq2 = (0.1 * tol / m) ** 2
+    tol2 = tol * tol
+    gtol2 = (16.0 * EPS * LT) ** 2
+    px = P0[:, 0].copy()
+    py = P0[:, 1].copy()
+    H, V = catenary.start_forces(ax - px, ay - py, LT, EAc, w)
     conv = np.zeros(n, dtype=bool)
+    outP = np.empty((n, 2))
+    outH = np.empty((m, n))
+    outV = np.empty((m, n))
     rows = np.arange(n)
-    Pa, Ha, Va, La = P, H, V, L0
+    La, g2tol = LT, gtol2
     it = 0
     for it in range(1, max_iter + 1):
-        sx, sy, cxx, cxy, cyy = catenary.span_and_flexibility(Ha, Va, La, EA, w)
-        gx = sx - (ax - Pa[:, 0:1])
-        gy = sy - (ay - Pa[:, 1:2])
+        sx, sy, cxx, cxy, cyy = catenary.span_and_flexibility(H, V, La, EAc, w)
+        gx = sx - (ax - px)
+        gy = sy - (ay - py)
         det = cxx * cyy - cxy * cxy
-        kxx, kxy, kyy = cyy / det, -cxy / det, cxx / det
+        kxx = cyy / det
+        kxy = -cxy / det
+        kyy = cxx / det
         rx = kxx * gx + kxy * gy  # K_i g_i, N
         ry = kxy * gx + kyy * gy
-        Fx = Ha.sum(axis=1) + W[0]
-        Fy = Va.sum(axis=1) + W[1]
-        ok_q = ((rx * rx + ry * ry) <= tq * tq) | ((gx * gx + gy * gy) <= gtol2[rows])
-        fin = (np.hypot(Fx, Fy) <= tol) & ok_q.all(axis=1)
-        if fin.any():
+        Fx = H.sum(axis=0) + W[0]
+        Fy = V.sum(axis=0) + W[1]
+        ok_q = ((rx * rx + ry * ry) <= tq2) | ((gx * gx + gy * gy) <= g2tol)
+        fin = ((Fx * Fx + Fy * Fy) <= tol2) & ok_q.all(axis=0)
+        nfin = int(np.count_nonzero(fin))
+        # compact when a quarter of the working set has converged (or all of it); converged rows
+        # kept until then take one more Newton step, which moves them by far less than tol / K
+        if nfin and (4 * nfin >= fin.size or it == max_iter):
             r = rows[fin]
-            P[r], H[r], V[r] = Pa[fin], Ha[fin], Va[fin]
+            outP[r, 0] = px[fin]
+            outP[r, 1] = py[fin]
+            outH[:, r] = H[:, fin]
+            outV[:, r] = V[:, fin]
             conv[r] = True
             keep = ~fin
             rows = rows[keep]
             if rows.size == 0:
                 break
-            Pa, Ha, Va, La = Pa[keep], Ha[keep], Va[keep], La[keep]
-            Fx, Fy, rx, ry = Fx[keep], Fy[keep], rx[keep], ry[keep]
-            kxx, kxy, kyy = kxx[keep], kxy[keep], kyy[keep]
-            gx, gy = gx[keep], gy[keep]
-        Kxx = kxx.sum(axis=1)
-        Kxy = kxy.sum(axis=1)
-        Kyy = kyy.sum(axis=1)
-        bx = Fx - rx.sum(axis=1)
-        by = Fy - ry.sum(axis=1)
+            px, py, H, V, La, g2tol = px[keep], py[keep], H[:, keep], V[:, keep], La[:, keep], \
+                g2tol[:, keep]
+            Fx, Fy, rx, ry = Fx[keep], Fy[keep], rx[:, keep], ry[:, keep]
+            kxx, kxy, kyy = kxx[:, keep], kxy[:, keep], kyy[:, keep]
+            gx, gy = gx[:, keep], gy[:, keep]
+        Kxx = kxx.sum(axis=0)
+        Kxy = kxy.sum(axis=0)
+        Kyy = kyy.sum(axis=0)
+        bx = Fx - rx.sum(axis=0)
+        by = Fy - ry.sum(axis=0)
         dt = Kxx * Kyy - Kxy * Kxy
         dPx = (Kyy * bx - Kxy * by) / dt
         dPy = (Kxx * by - Kxy * bx) / dt
-        ex = gx + dPx[:, None]
-        ey = gy + dPy[:, None]
-        dH = -(kxx * ex + kxy * ey)
-        dV = -(kxy * ex + kyy * ey)
-        cross = dH * Ha < 0.0
-        lim = np.where(cross, 0.9 * np.abs(Ha) / np.maximum(np.abs(dH), 1e-300), 1.0)
-        alpha = np.minimum(1.0, lim)
-        Pa = Pa + np.column_stack([dPx, dPy])
-        Ha = Ha + alpha * dH
-        Va = Va + alpha * dV
+        gx += dPx
+        gy += dPy
+        dH = -(kxx * gx + kxy * gy)
+        dV = -(kxy * gx + kyy * gy)
+        cross = dH * H < 0.0
+        if cross.any():
+            alpha = np.where(cross, np.minimum(1.0, 0.9 * np.abs(H) / np.maximum(np.abs(dH),
+                                                                                 1e-300)), 1.0)
+            dH *= alpha
+            dV *= alpha
+        px = px + dPx
+        py = py + dPy
+        H = H + dH
+        V = V + dV
     if rows.size:
-        P[rows], H[rows], V[rows] = Pa, Ha, Va
-    return P, H, V, conv, it
+        outP[rows, 0] = px
+        outP[rows, 1] = py
+        outH[:, rows] = H
+        outV[:, rows] = V
+    return outP, outH.T.copy(), outV.T.copy(), conv, it
 
 
 def _solve_chunk(a, L0, EA, w, W, P0, tol, max_iter):
