@@ -232,3 +232,19 @@ def test_chain_simulator_pickles_and_continues_bit_identically():
         np.testing.assert_array_equal(out.position_mm, ref.position_mm)
         np.testing.assert_array_equal(out.tensions_N, ref.tensions_N)
         np.testing.assert_array_equal(twin.chains.node_positions_mm(), sim.chains.node_positions_mm())
+
+
+def test_nested_fallback_finds_the_same_equilibria(monkeypatch):
+    """Rows the monolithic Newton leaves unconverged go to the nested Newton; forcing every row
+    there (one monolithic iteration) must give the same equilibria."""
+    import cdpm_env.model.statics_sag as statics_sag
+
+    _, t, l0 = _large_problem(400, seed=3)
+    args = (t.anchors_mm, l0, t.EA_N, t.weight_N)
+    w = t.cable_weight_N_per_mm
+    ref = solve_equilibrium(*args, cable_weight_N_per_mm=w)
+    monkeypatch.setattr(statics_sag, "MONOLITHIC_ITER", 1)
+    nested = solve_equilibrium(*args, cable_weight_N_per_mm=w)
+    assert ref.converged.all() and nested.converged.all()
+    np.testing.assert_allclose(nested.position_mm, ref.position_mm, atol=1e-8)
+    np.testing.assert_allclose(nested.tensions_N, ref.tensions_N, rtol=1e-8, atol=1e-8)
