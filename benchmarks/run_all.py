@@ -2,7 +2,7 @@
 
 Performance is measured here, never in timed unit tests (the machines are shared and noisy);
 the numbers are written into the docs: docs/foundation.md (kinematics), docs/physics.md
-(quasi-static equilibria), docs/dynamics.md (pymunk), docs/optimizers.md (SSA vs mealpy), and
+(quasi-static equilibria), docs/dynamics.md (pymunk; both also for the heavy cables of bench_sag), docs/optimizers.md (SSA vs mealpy), and
 the README (the full ``experiments.compare`` run, timed separately with ``time make compare``).
 """
 
@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("bench_kinematics", "bench_statics", "bench_dynamics", "bench_optimizers")
+BENCHMARKS = (
+    "bench_kinematics", "bench_statics", "bench_dynamics", "bench_sag", "bench_optimizers",
+)
 
 
 def main() -> None:
