@@ -63,7 +63,9 @@ class RigResult:
     did not detect the target); tensions_N (n, m); slack (n, m) bool; ok (n,) bool; messages:
     tuple of n strings, "" for rows that are ok; detected (n,) bool: the camera detected the
     target (False for a dropout and for every row of ``measure=False``), so
-    ``measured_mm[detected]`` is finite; time_s (n,) the rig clock at the end of each move.
+    ``measured_mm[detected]`` is finite; time_s (n,) the rig clock at the end of each move;
+    sag_mm (n, m): each cable's largest distance from its chord when the truth has heavy cables
+    (``cable_mass_kg_per_m`` > 0), else None.
     """
 
     command_mm: np.ndarray
@@ -76,6 +78,7 @@ class RigResult:
     messages: tuple
     detected: np.ndarray | None = None
     time_s: np.ndarray | None = None
+    sag_mm: np.ndarray | None = None
 
 
 def _in_simulation(method):
@@ -269,7 +272,8 @@ class Rig:
             row = int(np.argwhere(l0 <= 0)[0, 0])
             raise ValueError(f"commands_mm {validation.row_label(row)} gives a non-positive free length")
         eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm,
-                                       P0=P0, law=self._law)
+                                       P0=P0, law=self._law,
+                                       cable_weight_N_per_mm=t.cable_weight_N_per_mm)
         return eq, l0
 
     def _quasi_static(self, c: np.ndarray):
@@ -319,6 +323,7 @@ class Rig:
         c = self._validate(commands_mm)
         n = c.shape[0]
         creep = None
+        sag = None
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
@@ -327,6 +332,7 @@ class Rig:
         elif self._sim is None:
             eq, l0, new_state, creep = self._quasi_static(c)
             P, T, slack, conv = eq.position_mm, eq.tensions_N, eq.slack, eq.converged
+            sag = eq.sag_mm
             what = "no equilibrium found"
             times = self.clock_s + self.control_period_s * np.arange(1, n + 1)
         else:
@@ -358,7 +364,8 @@ class Rig:
         else:
             measured = np.full((n, 2), np.nan)
             detected = np.zeros(n, dtype=bool)
-        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times)
+        return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times,
+                         sag)
 
     def _measure(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The camera: Gaussian noise, then (only when the sensor has them, so that a plain

@@ -28,6 +28,8 @@ li2023's)::
     frame_stiffness_N_per_mm = 0.0   # exit-point stiffness along the cable (0: rigid frame)
     creep_ratio = 0.0                # standard-linear-solid creep: delayed / elastic extension
     creep_time_s = 0.0               # its time constant (> 0 when creep_ratio > 0)
+    cable_mass_kg_per_m = 0.0        # cable mass per metre; > 0: sagging cables (Irvine's
+                                     # elastic catenary, cdpm_env.model.catenary); optional
     [sensor]
     noise_sigma_mm = 0.16            # Gaussian measurement noise per axis
     outlier_probability = 0.0        # optional: gross error with this probability ...
@@ -74,6 +76,7 @@ from cdpm_env.model.cables import LinearElasticLaw
 from cdpm_env.model.creep import CreepLaw
 from cdpm_env.model.friction import half_width_mm
 from cdpm_env.model.mechanism import (
+    GRAVITY_M_S2,
     MECHANISM_KEYS,
     MECHANISM_OPTIONAL,
     Mechanism,
@@ -95,6 +98,7 @@ TRUTH_KEYS = (
     *("drive_scale_sigma", "guide_misalignment_sigma_deg", "drum_radius_rel_sigma",
       "drum_eccentricity_mm", "routing_length_mm", "frame_stiffness_N_per_mm", "creep_ratio",
       "creep_time_s"),
+    "cable_mass_kg_per_m",
 )
 SENSOR_KEYS = ("noise_sigma_mm", "outlier_probability", "outlier_sigma_mm", "dropout_probability")
 EA_REL_SIGMA_MAX = 0.25
@@ -112,6 +116,7 @@ TRUTH_DEFAULTS = {
     "frame_stiffness_N_per_mm": 0.0,
     "creep_ratio": 0.0,
     "creep_time_s": 0.0,
+    "cable_mass_kg_per_m": 0.0,
 }
 SENSOR_DEFAULTS = {"outlier_probability": 0.0, "outlier_sigma_mm": 0.0, "dropout_probability": 0.0}
 #: Upper bounds that keep each effect a small deviation (the models are first-order in them).
@@ -170,6 +175,7 @@ class TruthSpec:
     frame_stiffness_N_per_mm: float = 0.0
     creep_ratio: float = 0.0
     creep_time_s: float = 0.0
+    cable_mass_kg_per_m: float = 0.0
 
     def __post_init__(self) -> None:
         vals = _check_table("[truth]", {k: getattr(self, k) for k in TRUTH_KEYS}, TRUTH_KEYS)
@@ -272,6 +278,12 @@ class Scenario:
         if self.truth.drum_eccentricity_mm >= self.mechanism.drum_radius_mm > 0:
             raise ValueError("[truth] drum_eccentricity_mm must be smaller than [mechanism] "
                              "drum_radius_mm")
+        if self.truth.cable_mass_kg_per_m > 0:  # the catenary is solved without these
+            for key in ("pulley_radius_mm", "routing_length_mm", "frame_stiffness_N_per_mm",
+                        "creep_ratio"):
+                if getattr(self.truth, key) > 0:
+                    raise ValueError(f"[truth] cable_mass_kg_per_m > 0 needs {key} = 0 (a "
+                                     "sagging cable with it is not modelled)")
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Scenario):
@@ -347,7 +359,8 @@ class RigTruth:
     Arrays are read-only float64. ``anchors_mm`` (m, 2) true exit points, ``zero_length_mm`` (m,)
     zero-length errors dl_i (free length = command + dl + friction shift), ``EA_N`` (m,) true
     stiffness, ``friction_N`` (m,) pulley friction, and the scalars ``pulley_radius_mm``,
-    ``drive_segment_mm``, ``damping_N_s_per_mm``, ``noise_sigma_mm``, ``mass_kg``.
+    ``drive_segment_mm``, ``damping_N_s_per_mm``, ``noise_sigma_mm``, ``mass_kg``,
+    ``cable_mass_kg_per_m`` (0: massless straight cables).
     """
 
     anchors_mm: np.ndarray
@@ -368,6 +381,7 @@ class RigTruth:
     frame_stiffness_N_per_mm: float = 0.0
     creep_ratio: float = 0.0
     creep_time_s: float = 0.0
+    cable_mass_kg_per_m: float = 0.0
 
     def __post_init__(self) -> None:
         m = np.shape(self.anchors_mm)[0]
@@ -418,6 +432,11 @@ class RigTruth:
     @property
     def weight_N(self) -> np.ndarray:
         return weight_of(self.mass_kg)
+
+    @property
+    def cable_weight_N_per_mm(self) -> float:
+        """Weight of the cables per mm of unstretched length, N/mm (0: massless cables)."""
+        return self.cable_mass_kg_per_m * GRAVITY_M_S2 * 1e-3
 
     @property
     def friction_half_width_mm(self) -> np.ndarray:
@@ -487,6 +506,7 @@ def draw_truth(scenario: Scenario, rng: np.random.Generator) -> RigTruth:
         creep_ratio=spec.creep_ratio,
         creep_time_s=spec.creep_time_s,
         **effects,
+        cable_mass_kg_per_m=spec.cable_mass_kg_per_m,
     )
 
 
