@@ -153,7 +153,7 @@ def test_make_vec_sync_steps_like_single_envs():
     for a in actions:
         obs_v, rew, _, _, _ = vec.step(np.stack([a, -a]))
         rewards.append(rew)
-    assert obs_v.shape == (2, 9) and obs_v.dtype == np.float32
+    assert obs_v.shape == (2, 15) and obs_v.dtype == np.float32
     # the sync vector env seeds its sub-envs with seed, seed + 1
     for j, sign in enumerate((1, -1)):
         single = gym.make(QS_ID)
@@ -280,15 +280,48 @@ def test_observation_layout():
     diag = np.hypot(1500.0, 2100.0)
     lengths = np.linalg.norm(ANCHORS[None] - targets[:, None], axis=2)
 
-    def expected(k, err):
-        return np.concatenate([targets[k] / half, lengths[k] / diag, err / 10.0, [k / 50]])
+    def expected(k, last_action, err):
+        previous = targets[k - 1] / half if k > 0 else np.zeros(2)  # home: the frame centre
+        return np.concatenate([targets[k] / half, previous, lengths[k] / diag, last_action,
+                               np.tanh(err / 10.0), [k / 50]])
 
-    np.testing.assert_allclose(obs, expected(0, np.zeros(2)), rtol=1e-6, atol=1e-7)
-    for k in range(1, 4):
-        obs, _, _, _, info = env.step(np.zeros(4, dtype=np.float32))
-        assert obs.dtype == np.float32 and obs.shape == (9,)
-        np.testing.assert_allclose(obs, expected(k, info["measured_mm"] - targets[k - 1]),
+    np.testing.assert_allclose(obs, expected(0, np.zeros(4), np.zeros(2)), rtol=1e-6, atol=1e-7)
+    for k, a in enumerate(random_actions(3, seed=8) * 0.5, start=1):
+        obs, _, _, _, info = env.step(a)
+        assert obs.dtype == np.float32 and obs.shape == (15,)
+        np.testing.assert_allclose(obs, expected(k, a, info["measured_mm"] - targets[k - 1]),
                                    rtol=1e-6, atol=1e-7)
+
+
+def test_dynamic_observation_ends_with_the_velocity():
+    env = CompensationEnv(fidelity="dynamic", rig_seed=0, dynamic_mode="run")
+    env.reset(seed=0)
+    assert env.observation_space.shape == (17,)
+    obs = None
+    for _ in range(3):
+        obs, _, _, _, _ = env.step(np.zeros(4, dtype=np.float32))
+    # the body's own velocity, from the simulator's state after the step
+    v = env.rig.velocity_mm_s
+    assert np.hypot(*v) > 1.0  # moving along the line in "run" mode
+    np.testing.assert_allclose(obs[15:17], np.tanh(v / 500.0), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("fidelity", ["quasi_static", "dynamic"])
+def test_observation_bounds_are_tight_and_hold(fidelity):
+    env = CompensationEnv(fidelity=fidelity, trajectory="random", rig_seed=1)
+    space = env.observation_space
+    m = 4
+    assert np.array_equal(space.low[4:4 + m], np.zeros(m)) and np.all(space.high == 1.0)
+    assert np.all(space.low[:4] == -1.0) and space.low[6 + 2 * m] == 0.0
+    n_steps = 8 if fidelity == "dynamic" else 50
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        assert space.contains(obs)
+        for a in random_actions(n_steps, seed=seed):
+            obs, _, terminated, _, _ = env.step(a)
+            assert space.contains(obs), obs
+            if terminated:
+                break
 
 
 def test_action_scaling_adds_the_correction_in_geometric_length():
@@ -400,3 +433,207 @@ def test_step_before_reset_and_bad_kwargs_raise():
         CompensationEnv(max_correction_mm=0.0)
     with pytest.raises(ValueError, match="render_mode"):
         CompensationEnv(render_mode="human")
+
+
+# --- issue #14 defects and #11 item 3 -----------------------------------------------------------
+DIAGONAL_MM = float(np.hypot(1500.0, 2100.0))
+
+
+@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("rig_seed", [None, 0])
+@pytest.mark.parametrize("trajectory", ["line", "random"])
+def test_both_checkers_pass_with_and_without_a_fixed_rig(env_id, rig_seed, trajectory):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gym_check_env(gym.make(env_id, rig_seed=rig_seed, trajectory=trajectory).unwrapped)
+        sb3_check_env(gym.make(env_id, rig_seed=rig_seed, trajectory=trajectory).unwrapped,
+                      warn=True)
+    assert [str(w.message) for w in caught] == []
+
+
+def test_measurements_count_per_episode_and_the_rig_keeps_its_lifetime_count():
+    env = CompensationEnv(rig_seed=0, trajectory=[[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    for episode in range(3):
+        obs, info = env.reset(seed=episode)
+        assert info == {"measurements": 0, "rig_measurements": 3 * episode}
+        counts = [env.step(np.zeros(4, dtype=np.float32))[4]["measurements"] for _ in range(3)]
+        assert counts == [1, 2, 3]
+        assert env.rig.measurements == 3 * (episode + 1)
+
+
+def constant_action_return(env, action):
+    env.reset(seed=0)
+    total, steps = 0.0, []
+    for _ in range(len(env.targets_mm)):
+        obs, r, terminated, truncated, info = env.step(action)
+        total += r
+        steps.append((r, info))
+        if terminated:
+            break
+    return total, steps
+
+
+def test_a_fault_is_penalised_so_that_faulting_never_pays_dynamic():
+    """The issue's case: this constant action faulted at step 10 and returned -18.9, more than
+    the zero action's -467.8."""
+    env = CompensationEnv(fidelity="dynamic", rig_seed=0)
+    fault_return, steps = constant_action_return(env, np.array([-0.73, 0.44, 0.05, -0.38],
+                                                               dtype=np.float32))
+    k = len(steps) - 1
+    r, info = steps[-1]
+    assert not info["ok"] and k < 49
+    assert info["fault"] == f"target {k + 1}: the end-effector did not come to rest within 2.0 s"
+    assert r == -DIAGONAL_MM * (50 - k)  # the worst reward for this and every remaining step
+    prefix = sum(s[0] for s in steps[:-1])
+    # completing the same prefix can at worst earn the worst reward for the 50 - k steps left
+    assert fault_return == pytest.approx(prefix - DIAGONAL_MM * (50 - k), rel=1e-12)
+    zero_return, _ = constant_action_return(env, np.zeros(4, dtype=np.float32))
+    assert fault_return < zero_return
+
+
+def test_a_fault_ends_the_episode_and_step_raises_until_reset():
+    """Issue #11, item 3: with max_correction_mm=2000 and action +1, step 0 left the frame, then
+    the env accepted 49 more steps, each counted as a measurement."""
+    env = CompensationEnv(rig_seed=0, max_correction_mm=2000.0)
+    env.reset(seed=0)
+    obs, r, terminated, truncated, info = env.step(np.ones(4, dtype=np.float32))
+    assert terminated and not truncated and not info["ok"]
+    assert info["fault"].startswith("target 1: the end-effector is outside the frame at")
+    assert r == -DIAGONAL_MM * 50
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match="episode is over"):
+            env.step(np.zeros(4, dtype=np.float32))
+    assert env.rig.measurements == 1
+    env.reset(seed=1)
+    assert env.step(np.zeros(4, dtype=np.float32))[4]["ok"]
+
+
+def test_step_before_reset_raises_also_with_a_fixed_rig():
+    env = CompensationEnv(rig_seed=0)  # the rig exists from the constructor on
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step(np.zeros(4, dtype=np.float32))
+    assert env.rig.measurements == 0
+
+
+def test_a_command_that_would_be_non_positive_is_a_fault_not_an_exception():
+    """A legal action within [-1, 1] raised 'commands_mm row 0 has a non-positive length'."""
+    env = CompensationEnv(rig_seed=0, max_correction_mm=5000.0)
+    env.reset(seed=0)
+    a = np.array([-1.0, 0.0, 0.0, 0.0], dtype=np.float32)
+    obs, r, terminated, _, info = env.step(a)
+    expected_command = nominal_commands(line_p2p3()[:1], LI.mechanism)[0]
+    expected_command[0] -= 5000.0 * (1.0 - LI.mechanism.pretension_N / LI.mechanism.cable_EA_N)
+    assert expected_command[0] < 0
+    np.testing.assert_allclose(info["command_mm"], expected_command, rtol=0, atol=1e-9)
+    assert terminated and not info["ok"] and r == -DIAGONAL_MM * 50
+    assert info["fault"].startswith("target 1: the command would make the drive length of "
+                                    "cable(s) [1] <= 0")
+    assert info["measurements"] == 0 and env.rig.measurements == 0  # not executed
+    assert env.observation_space.contains(obs)
+
+
+def test_bad_kwargs_fail_at_make_with_a_message():
+    for bad in (np.nan, np.inf, 0.0, -0.05, "0.05", True):
+        with pytest.raises(ValueError, match="control_period_s"):
+            CompensationEnv(control_period_s=bad)
+    with pytest.raises(ValueError, match=r"fidelity must be one of .*'quasistatic'"):
+        gym.make(QS_ID, fidelity="quasistatic")  # fails at make, not at reset
+    with pytest.raises(ValueError, match="CompensationDynamic-v0: fidelity must be 'dynamic'"):
+        gym.make(DYN_ID, fidelity="quasi_static")
+    with pytest.raises(ValueError, match="use cdpm_env/CompensationDynamic-v0"):
+        gym.make(QS_ID, fidelity="dynamic")
+    with pytest.raises(ValueError, match="dynamic_mode"):
+        CompensationEnv(dynamic_mode="run")  # needs the dynamic fidelity
+    with pytest.raises(ValueError, match="rig_seed"):
+        CompensationEnv(rig_seed=-1)
+    with pytest.raises(ValueError, match=r"known: line, circle, static, workspace, random"):
+        CompensationEnv(trajectory="sqaure")
+    env = CompensationEnv(rig_seed=0)
+    with pytest.raises(ValueError, match="options: unknown keys"):
+        env.reset(options={"trajectroy": "circle"})
+
+
+def time_limits(env):
+    out = []
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            out.append(env._max_episode_steps)
+        env = env.env
+    return out
+
+
+def test_make_of_the_spec_gives_one_time_limit_and_the_spec_serialises():
+    traj = np.array([[0.0, 0.0], [30.0, -40.0], [-100.0, 120.0]])
+    env = gym.make(QS_ID, trajectory=traj, rig_seed=0)
+    again = gym.make(env.spec)
+    assert time_limits(env) == time_limits(again) == [3]
+    text = env.spec.to_json()
+    spec = gym.envs.registration.EnvSpec.from_json(text)
+    rebuilt = gym.make(spec)
+    assert time_limits(rebuilt) == [3]
+    assert np.array_equal(rebuilt.unwrapped.targets_mm, traj)
+    r1 = rollout(env, random_actions(3, seed=1), seed=2)
+    r2 = rollout(rebuilt, random_actions(3, seed=1), seed=2)
+    assert_same_rollouts(r1, r2)
+
+
+def test_reset_options_trajectory_holds_for_one_episode():
+    env = gym.make(QS_ID, rig_seed=0)
+    traj = np.array([[0.0, 0.0], [50.0, -20.0], [-100.0, 120.0]])
+    env.reset(seed=0, options={"trajectory": traj})
+    steps = [env.step(np.zeros(4, dtype=np.float32)) for _ in range(3)]
+    assert np.array_equal(np.array([s[4]["target_mm"] for s in steps]), traj)
+    assert [s[2:4] for s in steps] == [(False, False)] * 2 + [(True, True)]
+    # the plain env commands what an env built on that trajectory commands
+    plain = CompensationEnv(trajectory=traj, rig_seed=0)
+    plain.reset(seed=0)
+    for s in steps:
+        assert np.array_equal(plain.step(np.zeros(4, dtype=np.float32))[4]["command_mm"],
+                              s[4]["command_mm"])
+    env.reset(seed=0)  # back to the env's own trajectory, and its TimeLimit
+    assert np.array_equal(env.unwrapped.targets_mm, line_p2p3()) and time_limits(env) == [50]
+    env.reset(seed=0, options={"trajectory": "circle"})
+    assert np.array_equal(env.unwrapped.targets_mm, circle()) and time_limits(env) == [51]
+    with pytest.raises(ValueError, match=r"trajectory row 1 \[900.0, 0.0\].*outside"):
+        env.reset(options={"trajectory": [[0.0, 0.0], [900.0, 0.0]]})
+
+
+def test_random_trajectory_is_drawn_per_episode_from_the_reset_seed():
+    env = CompensationEnv(trajectory="random", rig_seed=0)
+    drawn = {}
+    for seed in (0, 1, 0):
+        env.reset(seed=seed)
+        drawn.setdefault(seed, []).append(env.targets_mm.copy())
+    assert np.array_equal(drawn[0][0], drawn[0][1])
+    assert not np.array_equal(drawn[0][0], drawn[1][0])
+    env.reset()  # no seed: the env's generator goes on, a new path
+    assert not np.array_equal(env.targets_mm, drawn[0][1])
+    assert env.targets_mm.shape == (50, 2) and np.all(env.mechanism.contains(env.targets_mm, 1.0))
+    # the derived per-target arrays follow the targets
+    np.testing.assert_allclose(env.nominal_commands_mm,
+                               nominal_commands(env.targets_mm, LI.mechanism), rtol=0, atol=1e-9)
+    assert env.feedforward_mm.shape == (50, 4) and not env.feedforward_mm.any()
+
+
+def test_record_video_writes_an_episode_with_one_frame_per_step(tmp_path):
+    moviepy = pytest.importorskip("moviepy")  # the "video" extra
+    env = gym.make(QS_ID, render_mode="rgb_array", rig_seed=0,
+                   trajectory=[[0.0, 0.0], [30.0, 0.0], [60.0, 0.0], [90.0, 0.0]])
+    env = gym.wrappers.RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda e: True,
+                                   disable_logger=True)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        *_, terminated, truncated, _ = env.step(np.zeros(4, dtype=np.float32))
+        done = terminated or truncated
+    env.close()
+    files = sorted((tmp_path / "videos").glob("*.mp4"))
+    assert len(files) == 1
+    clip = moviepy.VideoFileClip(str(files[0]))
+    try:
+        assert clip.fps == 20  # metadata["render_fps"]
+        frames = list(clip.iter_frames())
+        assert len(frames) == 5  # the reset frame and one per step
+        assert frames[0].shape[2] == 3 and not np.array_equal(frames[0], frames[-1])
+    finally:
+        clip.close()

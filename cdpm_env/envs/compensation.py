@@ -1,20 +1,8 @@
-"""The compensation task as a Gymnasium environment.
-
-An episode walks the targets of a trajectory, one step per target. At each step the agent (or an
-optimiser, or a compensator wrapper) adds a bounded correction to the cable lengths that the
-controller computes from the nominal geometry (inverse kinematics, Eq. 1, plus the pretension
-rule); the simulated rig executes the command and its vision sensor measures where the end-effector
-went. The reward is minus the measured position error in mm.
-
-Seeds. ``rig_seed`` fixes the hidden machine (exit-point and zero-length errors, ...) for the
-life of the env, which is what optimisers and agents learn; the seed given to ``reset`` then only
-seeds the sensor noise. With ``rig_seed=None`` a ``reset(seed=s)`` with an explicit seed draws a
-new machine from ``s`` (truth and noise both derived from ``s``) and a ``reset()`` without a seed
-keeps the machine and continues its noise stream.
-"""
+"""The compensation task as a Gymnasium environment; :class:`CompensationEnv`'s docstring is its spec."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -22,25 +10,49 @@ import numpy as np
 from gymnasium import spaces
 
 from cdpm_env.model import kinematics
-from cdpm_env.sim.rig import Rig
+from cdpm_env.sim.rig import DYNAMIC_MODES, FIDELITIES, Rig
 from cdpm_env.sim.scenario import load_scenario
-from cdpm_env.task import targets
+from cdpm_env.task import families, targets
 
+#: Scale of the measured-error slice: tanh(error / 10 mm), linear to 2 % up to 2.5 mm.
 OBS_ERROR_SCALE_MM = 10.0
-OBS_ERROR_BOUND = 100.0
+#: Scale of the velocity slice (dynamic fidelity): tanh(v / 500 mm/s); 500 mm/s is about the
+#: speed of the paper's circle, 200 mm x 0.8 pi rad/s (Section 3.2.2).
+OBS_VELOCITY_SCALE_MM_S = 500.0
+#: Trajectory names accepted by ``trajectory=`` and ``reset(options={"trajectory": ...})``.
+TRAJECTORY_NAMES = ("line", "circle", "static", "workspace", "random")
+#: Targets per episode of ``trajectory="random"``.
+RANDOM_TRAJECTORY_POINTS = 50
+STATIC_FIDELITIES = ("quasi_static", "kinematic")
 
 
-def resolve_trajectory(trajectory: Any, static_seed: int = 0) -> np.ndarray:
-    """Targets ``(n, 2)`` mm: ``"line"`` (ISO 9283 P2P3), ``"circle"`` (Section 3.2.2),
-    ``"static"`` (50 seeded points in the 520 mm test square), ``"workspace"`` (50 seeded points in
-    the workspace, as the paper's Section 4.3) or an ``(n, 2)`` array."""
+def resolve_trajectory(trajectory: Any, static_seed: int = 0,
+                       rng: np.random.Generator | None = None,
+                       anchors_mm: np.ndarray | None = None) -> np.ndarray:
+    """Targets ``(n, 2)`` mm of a trajectory name or array.
+
+    ``"line"`` (ISO 9283 P2P3), ``"circle"`` (Section 3.2.2), ``"static"`` (50 points in the
+    520 mm test square, seeded by ``static_seed``), ``"workspace"`` (50 points in the workspace,
+    Section 4.3, seeded by ``static_seed``), ``"random"`` (a line, arc or spline of
+    :func:`cdpm_env.task.families.random_trajectory` drawn from ``rng``, default
+    ``default_rng(static_seed)``) or an ``(n, 2)`` array.
+    """
     if isinstance(trajectory, str):
         if trajectory == "static":
             return targets.static_points(50, seed=static_seed)
         if trajectory == "workspace":
-            return targets.workspace_points(50, seed=static_seed)
-        return targets.named(trajectory)
-    pts = np.array(trajectory, dtype=np.float64)
+            return targets.workspace_points(50, seed=static_seed, anchors_mm=anchors_mm)
+        if trajectory == "random":
+            rng = np.random.default_rng(static_seed) if rng is None else rng
+            return families.random_trajectory(rng, RANDOM_TRAJECTORY_POINTS, anchors_mm=anchors_mm)
+        if trajectory in ("line", "circle"):
+            return targets.named(trajectory)
+        raise ValueError(f"unknown trajectory {trajectory!r}; known: {', '.join(TRAJECTORY_NAMES)}, "
+                         f"or an (n, 2) array in mm")
+    try:
+        pts = np.array(trajectory, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError("trajectory must be a name or an (n, 2) array of numbers") from None
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
         raise ValueError(f"trajectory must be a name or an (n, 2) array, got shape {pts.shape}")
     if not np.all(np.isfinite(pts)):
@@ -49,17 +61,153 @@ def resolve_trajectory(trajectory: Any, static_seed: int = 0) -> np.ndarray:
     return pts
 
 
-class CompensationEnv(gym.Env):
-    """Cable-length compensation on a simulated CDPM rig (quasi-static or pymunk fidelity).
+def _positive_finite(name: str, value: Any) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                     np.floating)):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {float(value)}")
+    return float(value)
 
-    Observation (float32): [target / half frame size (2), nominal cable lengths / frame diagonal (m),
-    last measured error / 10 mm (2), fraction of the episode done (1)].
-    Action (float32, [-1, 1]^m): the correction of the geometric cable lengths, in units of
-    ``max_correction_mm``. Out-of-range actions are clipped and ``info["action_clipped"]`` says so;
-    NaN or inf actions raise ``ValueError``.
+
+class CompensationEnv(gym.Env):
+    """Cable-length compensation of a simulated cable-driven parallel mechanism (Li et al. 2023).
+
+    ## Description
+
+    A planar CDPM (the paper's rig: 4 cables from exit points at the corners of a 1500 x 2100 mm
+    frame to a point end-effector) should follow a trajectory of targets. Its controller computes
+    drive lengths from the *nominal* geometry (inverse kinematics, Eq. 1, plus the pretension
+    rule), but the real machine differs: exit-point and zero-length errors, elastic cables that
+    sag under gravity, pulley friction with hysteresis, sensor noise. An episode walks the
+    targets, one step per target. At each step the agent adds a bounded correction to the
+    geometric cable lengths; the simulated rig executes the command, the end-effector comes to
+    rest (quasi-static or kinematic fidelity, or a pymunk body that settles, dynamic fidelity),
+    and a vision sensor measures where it went. The goal is to put the end-effector on every
+    target. All lengths are in mm, forces in N, times in s.
+
+    Compensator layers (:mod:`cdpm_env.compensation.layers`) install their commands as
+    ``feedforward_mm``, so that a zero action executes the compensated command and an action is
+    a residual on top of it.
+
+    ## Action Space
+
+    A float32 ``ndarray`` of shape ``(m,)`` (m = 4 cables), a correction of the geometric cable
+    lengths in units of ``max_correction_mm``:
+
+    | Num | Action | Unit | Min | Max |
+    |-----|--------|------|-----|-----|
+    | i (0..m-1) | correction of cable i+1's geometric length | `max_correction_mm` | -1.0 | 1.0 |
+
+    The drive lengths sent to the rig are ``nominal_command(target) + feedforward_mm[k]
+    + (1 - T_pre / EA) * max_correction_mm * action`` (the correction passes the same pretension
+    rule). Out-of-range entries are clipped to [-1, 1] and ``info["action_clipped"]`` says so;
+    NaN or inf entries, or a shape other than ``(m,)``, raise ``ValueError``.
+
+    ## Observation Space
+
+    A float32 ``ndarray`` of shape ``(7 + 2 m,)`` = 15 (quasi-static, kinematic) or
+    ``(9 + 2 m,)`` = 17 (dynamic), every entry within tight bounds. ``c`` is the frame's centre,
+    ``h`` half its size (750, 1050 mm for li2023), ``D`` its diagonal (2580.7 mm), k the index of
+    the current target, n the number of targets of the episode:
+
+    | Num | Observation | Unit | Min | Max |
+    |-----|-------------|------|-----|-----|
+    | 0-1 | current target, (p_k - c) / h | 1 | -1.0 | 1.0 |
+    | 2-3 | previous target, (p_{k-1} - c) / h; the home pose c at k = 0 | 1 | -1.0 | 1.0 |
+    | 4 .. 3+m | nominal cable lengths of the current target (Eq. 1) / D | 1 | 0.0 | 1.0 |
+    | 4+m .. 3+2m | last action (the agent's part of the last command; the rest of it is a function of the previous target); 0 at k = 0 | `max_correction_mm` | -1.0 | 1.0 |
+    | 4+2m, 5+2m | last measured error, tanh((measured - p_{k-1}) / 10 mm); 0 at k = 0 | 1 | -1.0 | 1.0 |
+    | 6+2m | progress, k / n | 1 | 0.0 | 1.0 |
+    | 7+2m, 8+2m | (dynamic only) end-effector velocity at the end of the last step, tanh(v / 500 mm/s) | 1 | -1.0 | 1.0 |
+
+    Bounds: the targets lie in the exit points' convex hull, inside the frame's bounding box,
+    so the first three slices are in their ranges by geometry; the others are bounded by
+    construction.
+
+    ## Rewards
+
+    ``r = -min(|measured - p_k|, D)``, minus the measured error in mm of the step, a Python float
+    in [-D, 0]. The cap D (the frame diagonal) is never reached by an executed command that
+    leaves the end-effector in the frame, except through noise of about a thousand sigma; it makes
+    -D the worst reward of a step.
+
+    A **fault** (see Episode End) ends the episode with the reward ``-D * (n - k)``: the worst
+    reward for this step and every remaining one. So no episode that faults at step k can
+    return more than any completion of the same first k steps.
+
+    ## Starting State
+
+    Every ``reset`` returns the rig to its home pose (the end-effector at rest under the home
+    command of the frame centre, pulley friction relaxed) and picks the episode's targets: those
+    of ``trajectory``, a new draw of ``trajectory="random"`` from the env's ``np_random``, or
+    ``options["trajectory"]`` (a name or an ``(n, 2)`` array in mm) for this episode only.
+
+    Seeds: ``rig_seed=s`` fixes the hidden machine for the env's life (``Rig(scenario,
+    truth_seed=s)``); ``reset(seed=k)`` then seeds the sensor noise, through
+    ``default_rng(np_random.integers(2**63 - 1))``, and the random trajectory, drawn next from
+    ``np_random``. With ``rig_seed=None``, ``reset(seed=k)`` draws a new machine from k; a
+    ``reset()`` without a seed keeps the machine and continues the env's generator. Same seeds,
+    same actions: bit-identical observations, rewards and infos.
+
+    ## Episode End
+
+    - Termination: after the last target (``terminated=True``); or at a **fault**: the rig
+      cannot execute the command (every cable slack, the end-effector outside the frame, no
+      equilibrium, or, dynamic, not at rest within ``settle_max_s`` = 2.0 s), or the command
+      would make a drive or free cable length <= 0 (then it is not executed and the step takes
+      no measurement). A fault sets ``info["ok"] = False`` and ``info["fault"]``, a message in
+      the episode's terms: ``"target 12: the end-effector did not come to rest within 2.0 s"``
+      (targets are numbered from 1).
+    - Truncation: the registered ids wrap the env in a ``TimeLimit`` of the episode's number of
+      targets, which truncates together with the last target's termination.
+    - ``step`` after the end, or before the first ``reset``, raises ``RuntimeError``.
+
+    ## Info
+
+    ``step``: ``target_mm`` (2,), ``command_mm`` (m,) the drive lengths sent, ``position_mm``
+    (2,) true pose, ``measured_mm`` (2,), ``error_mm`` (measured error, float),
+    ``true_error_mm``, ``error_xy_mm``, ``true_error_xy_mm``, ``tensions_N`` (m,), ``slack``
+    (m,) bool, ``measurements`` (rig measurements of this episode so far), ``action_clipped``,
+    ``step`` (k), ``ok``, and ``fault`` when not ok. A command that is not executed repeats the
+    previous step's pose, tensions and slack (the frame centre, 0 N and no slack at k = 0).
+    ``reset``: ``measurements`` (0) and ``rig_measurements``, the rig's lifetime count
+    (calibrations of compensator layers included). The rig's count is also ``env.rig.measurements``.
+
+    ## Arguments
+
+    ``gymnasium.make("cdpm_env/Compensation-v0", **kwargs)`` (fidelity ``"quasi_static"`` or
+    ``"kinematic"``), ``gymnasium.make("cdpm_env/CompensationDynamic-v0", **kwargs)`` (fidelity
+    ``"dynamic"`` only) or ``CompensationEnv(**kwargs)``:
+
+    - ``scenario="li2023"``: a shipped name (``"li2023"``, ``"geometric_only"``, ``"ideal"``),
+      a ``.toml`` path, a mapping or a :class:`~cdpm_env.sim.scenario.Scenario`.
+    - ``trajectory="line"``: one of ``"line"`` (ISO 9283 P2P3, 50 points), ``"circle"`` (51),
+      ``"static"``, ``"workspace"`` (50 seeded points, ``static_seed``), ``"random"`` (a new line,
+      arc or spline of 50 points per episode, :mod:`cdpm_env.task.families`), or an ``(n, 2)``
+      array in mm. A target outside the workspace (1 mm inside the exit points' convex hull)
+      raises ``ValueError`` naming the row.
+    - ``max_correction_mm=15.0``: the correction of an action of 1, finite and > 0.
+    - ``render_mode=None``: ``None`` or ``"rgb_array"``.
+    - ``rig_seed=None``: see Starting State.
+    - ``fidelity="quasi_static"``: ``"quasi_static"``, ``"kinematic"`` or ``"dynamic"``.
+    - ``static_seed=0``: seed of ``"static"``, ``"workspace"`` and of the targets ``"random"``
+      holds before the first reset.
+    - ``control_period_s=0.05``: dynamic fidelity: each command is ramped in over this time;
+      finite and > 0.
+    - ``dynamic_mode="settle"``: dynamic fidelity: ``"settle"`` (hold each command until the body
+      is at rest) or ``"run"`` (one control period per step: a trajectory in time).
+
+    ## Version History
+
+    - v0 (this version): per-episode ``measurements``; the fault penalty; ``step`` refuses to run
+      after the end or before ``reset``; a command <= 0 is a fault; the observation gained the
+      previous target, the last action and (dynamic) the velocity, with tight bounds (was 9
+      entries in [-100, 100]); ``trajectory="random"`` and ``reset(options={"trajectory": ...})``.
     """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    _spec = None
 
     def __init__(
         self,
@@ -71,26 +219,30 @@ class CompensationEnv(gym.Env):
         fidelity: str = "quasi_static",
         static_seed: int = 0,
         control_period_s: float = 0.05,
+        dynamic_mode: str = "settle",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if not (np.isfinite(max_correction_mm) and max_correction_mm > 0):
-            raise ValueError(f"max_correction_mm must be finite and > 0, got {max_correction_mm}")
+        if fidelity not in FIDELITIES:
+            raise ValueError(f"fidelity must be one of {', '.join(FIDELITIES)}, got {fidelity!r}")
+        if dynamic_mode not in DYNAMIC_MODES:
+            raise ValueError(f"dynamic_mode must be one of {', '.join(DYNAMIC_MODES)}, "
+                             f"got {dynamic_mode!r}")
+        if dynamic_mode != "settle" and fidelity != "dynamic":
+            raise ValueError(f"dynamic_mode={dynamic_mode!r} needs fidelity='dynamic'")
+        self.max_correction_mm = _positive_finite("max_correction_mm", max_correction_mm)
+        self.control_period_s = _positive_finite("control_period_s", control_period_s)
+        if rig_seed is not None and (isinstance(rig_seed, (bool, np.bool_)) or not isinstance(
+                rig_seed, (int, np.integer)) or rig_seed < 0):
+            raise ValueError(f"rig_seed must be None or an int >= 0, got {rig_seed!r}")
         self.scenario = load_scenario(scenario)
         self.mechanism = self.scenario.mechanism
-        self.targets_mm = resolve_trajectory(trajectory, static_seed)
-        outside = ~self.mechanism.contains(self.targets_mm, margin_mm=1.0)
-        if np.any(outside):
-            row = int(np.flatnonzero(outside)[0])
-            raise ValueError(
-                f"trajectory row {row} {self.targets_mm[row].tolist()} lies outside the workspace "
-                f"(the exit points' convex hull)"
-            )
-        self.max_correction_mm = float(max_correction_mm)
+        self.trajectory = trajectory
+        self.static_seed = static_seed
         self.render_mode = render_mode
         self.rig_seed = rig_seed
         self.fidelity = fidelity
-        self.control_period_s = float(control_period_s)
+        self.dynamic_mode = dynamic_mode
 
         m = self.mechanism.m
         anchors = self.mechanism.anchors_mm
@@ -98,21 +250,71 @@ class CompensationEnv(gym.Env):
         self._centre_mm = (lo + hi) / 2
         self._half_size_mm = (hi - lo) / 2
         self._diagonal_mm = float(np.hypot(*(hi - lo)))
-        self.nominal_lengths_mm = kinematics.inverse_kinematics(anchors, self.targets_mm)
-        self.nominal_commands_mm = self.mechanism.command_from_geometric(self.nominal_lengths_mm)
-        # corrections installed by compensator wrappers (GeometricCompensation, GridIDWCompensation)
-        self.feedforward_mm = np.zeros_like(self.nominal_commands_mm)
+        self._shrink = 1.0 - self.mechanism.pretension_N / self.mechanism.cable_EA_N
+        self._set_targets(self._resolve(trajectory, None))
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(m,), dtype=np.float32)
-        n_obs = 2 + m + 2 + 1
-        high = np.full(n_obs, OBS_ERROR_BOUND, dtype=np.float32)
-        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self._with_velocity = fidelity == "dynamic"
+        low = np.concatenate([-np.ones(4), np.zeros(m), -np.ones(m + 2), [0.0],
+                              -np.ones(2 if self._with_velocity else 0)]).astype(np.float32)
+        high = np.ones_like(low)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
 
         self.rig: Rig | None = None
         if rig_seed is not None:
-            self.rig = self._make_rig(rig_seed)
+            self.rig = self._make_rig(int(rig_seed))
+        self._needs_reset = True
+        self._episode_override = False
+        self._begin_episode()
+
+    # --- spec: keep it JSON-serialisable (an array trajectory becomes a nested list) --------
+    @property
+    def spec(self):
+        return self._spec
+
+    @spec.setter
+    def spec(self, value) -> None:
+        traj = None if value is None else value.kwargs.get("trajectory")
+        if isinstance(traj, np.ndarray):
+            value = dataclasses.replace(value, kwargs={**value.kwargs, "trajectory": traj.tolist()})
+        self._spec = value
+
+    # --- targets ---------------------------------------------------------------------------
+    @property
+    def worst_reward(self) -> float:
+        """The worst reward of one step, -D (minus the frame diagonal, mm)."""
+        return -self._diagonal_mm
+
+    def _resolve(self, trajectory: Any, rng: np.random.Generator | None) -> np.ndarray:
+        pts = resolve_trajectory(trajectory, self.static_seed, rng, self.mechanism.anchors_mm)
+        outside = ~self.mechanism.contains(pts, margin_mm=1.0)
+        if np.any(outside):
+            row = int(np.flatnonzero(outside)[0])
+            raise ValueError(
+                f"trajectory row {row} {pts[row].tolist()} lies outside the workspace "
+                f"(the exit points' convex hull)"
+            )
+        return pts
+
+    def _set_targets(self, pts: np.ndarray) -> None:
+        """The episode's targets and everything the env derives from them."""
+        self.targets_mm = pts
+        self.nominal_lengths_mm = kinematics.inverse_kinematics(self.mechanism.anchors_mm, pts)
+        self.nominal_commands_mm = self.mechanism.command_from_geometric(self.nominal_lengths_mm)
+        # corrections installed by compensator layers at reset (cdpm_env.compensation.layers)
+        self.feedforward_mm = np.zeros_like(self.nominal_commands_mm)
+        self._target_obs = (pts - self._centre_mm) / self._half_size_mm
+        self._lengths_obs = self.nominal_lengths_mm / self._diagonal_mm
+
+    def _begin_episode(self) -> None:
+        m = self.mechanism.m
         self._k = 0
+        self._episode_measurements = 0
+        self._last_action = np.zeros(m)
         self._last_error_xy = np.zeros(2)
+        self._last_velocity = np.zeros(2)
+        self._last_state = (self._centre_mm.copy(), self._centre_mm.copy(), np.zeros(m),
+                            np.zeros(m, dtype=bool))
         self._path_true: list[np.ndarray] = []
         self._last_result = None
 
@@ -128,7 +330,7 @@ class CompensationEnv(gym.Env):
     # --- gymnasium API ---------------------------------------------------------------------
     def _make_rig(self, seed: int) -> Rig:
         return Rig(self.scenario, truth_seed=seed, fidelity=self.fidelity,
-                   control_period_s=self.control_period_s)
+                   control_period_s=self.control_period_s, dynamic_mode=self.dynamic_mode)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -137,26 +339,38 @@ class CompensationEnv(gym.Env):
             self.rig = self._make_rig(rig_seed)
         else:
             self.rig.reseed_noise(int(self.np_random.integers(2**63 - 1)))
+        options = dict(options or {})
+        unknown = set(options) - {"trajectory"}
+        if unknown:
+            raise ValueError(f"options: unknown keys {sorted(unknown)}; known: ['trajectory']")
+        trajectory = options.get("trajectory", self.trajectory)
+        random = isinstance(trajectory, str) and trajectory == "random"
+        if "trajectory" in options or random or self._episode_override:
+            self._set_targets(self._resolve(trajectory, self.np_random))
+        # an options trajectory holds for one episode: the next reset restores the env's own
+        self._episode_override = "trajectory" in options
         self.rig.reset()
-        self._k = 0
-        self._last_error_xy = np.zeros(2)
-        self._path_true = []
-        self._last_result = None
-        return self._observation(), {"measurements": self.rig.measurements}
+        self._begin_episode()
+        self._needs_reset = False
+        return self._observation(), {"measurements": 0,
+                                     "rig_measurements": int(self.rig.measurements)}
 
     def _observation(self) -> np.ndarray:
-        k = min(self._k, len(self.targets_mm) - 1)
-        target = (self.targets_mm[k] - self._centre_mm) / self._half_size_mm
-        lengths = self.nominal_lengths_mm[k] / self._diagonal_mm
-        err = np.clip(self._last_error_xy / OBS_ERROR_SCALE_MM, -OBS_ERROR_BOUND, OBS_ERROR_BOUND)
-        progress = self._k / len(self.targets_mm)
-        return np.concatenate([target, lengths, err, [progress]]).astype(np.float32)
+        n = len(self.targets_mm)
+        k = min(self._k, n - 1)
+        m = self.mechanism.m
+        obs = np.empty(self.observation_space.shape, dtype=np.float32)
+        obs[0:2] = self._target_obs[k]
+        obs[2:4] = self._target_obs[self._k - 1] if self._k > 0 else 0.0
+        obs[4:4 + m] = self._lengths_obs[k]
+        obs[4 + m:4 + 2 * m] = self._last_action
+        obs[4 + 2 * m:6 + 2 * m] = np.tanh(self._last_error_xy / OBS_ERROR_SCALE_MM)
+        obs[6 + 2 * m] = self._k / n
+        if self._with_velocity:
+            obs[7 + 2 * m:9 + 2 * m] = np.tanh(self._last_velocity / OBS_VELOCITY_SCALE_MM_S)
+        return obs
 
-    def step(self, action):
-        if self.rig is None:
-            raise RuntimeError("call reset() before step()")
-        if self._k >= len(self.targets_mm):
-            raise RuntimeError("the episode is over (all targets visited): call reset()")
+    def _check_action(self, action) -> tuple[np.ndarray, bool]:
         # check the shape before any reshape: a (2, 2) or (1, 4) action must not be silently
         # flattened into m cable corrections
         if np.shape(action) != self.action_space.shape:
@@ -165,41 +379,80 @@ class CompensationEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action has non-finite entries at {np.flatnonzero(~np.isfinite(a)).tolist()}")
         clipped = bool(np.any(np.abs(a) > 1.0))
-        a = np.clip(a, -1.0, 1.0)
-        k = self._k
-        target = self.targets_mm[k]
-        correction_mm = self.mechanism.command_from_geometric(a * self.max_correction_mm)
-        command = self.nominal_commands_mm[k] + self.feedforward_mm[k] + correction_mm
-        res = self.rig.execute(command[None, :])
+        return (np.clip(a, -1.0, 1.0) if clipped else a), clipped
+
+    def _fault_message(self, k: int, raw: str) -> str:
+        reason = raw.split(": ", 1)[1] if ": " in raw else raw
+        if reason == "did not come to rest":
+            reason = f"the end-effector did not come to rest within {float(self.rig.settle_max_s)} s"
+        elif reason == "no equilibrium found":
+            reason = "the rig found no static equilibrium for the command"
+        elif reason == "forward kinematics did not converge":
+            reason = "the rig's forward kinematics did not converge for the command"
+        return f"target {k + 1}: {reason}"
+
+    def _execute(self, k: int, command: np.ndarray):
+        """Run the command on the rig: (position, measured, tensions, slack, fault or "")."""
+        if np.any(command <= 0):
+            bad = (np.flatnonzero(command <= 0) + 1).tolist()
+            return (*self._last_state, f"target {k + 1}: the command would make the drive length "
+                    f"of cable(s) {bad} <= 0 ({command.round(3).tolist()} mm); not executed")
+        try:
+            res = self.rig.execute(command[None, :])
+        except ValueError as exc:
+            if "non-positive free length" not in str(exc):
+                raise
+            return (*self._last_state, f"target {k + 1}: the command would make a free cable "
+                    f"length <= 0 ({command.round(3).tolist()} mm); not executed")
         self._last_result = res
-        position = res.position_mm[0]
-        measured = res.measured_mm[0]
+        self._episode_measurements += 1
+        state = (res.position_mm[0], res.measured_mm[0], res.tensions_N[0], res.slack[0])
+        self._last_state = state
+        if self._with_velocity:
+            self._last_velocity = self.rig.velocity_mm_s
+        return (*state, "" if res.ok[0] else self._fault_message(k, res.messages[0]))
+
+    def step(self, action):
+        if self._needs_reset:
+            if self.rig is None or self._k == 0:
+                raise RuntimeError("call reset() before step()")
+            raise RuntimeError("the episode is over (all targets visited or a fault): call reset()")
+        a, clipped = self._check_action(action)
+        k = self._k
+        n = len(self.targets_mm)
+        target = self.targets_mm[k]
+        command = (self.nominal_commands_mm[k] + self.feedforward_mm[k]
+                   + self._shrink * self.max_correction_mm * a)
+        position, measured, tensions, slack, fault = self._execute(k, command)
         err_xy = measured - target
         true_xy = position - target
+        error = float(np.hypot(err_xy[0], err_xy[1]))
         self._last_error_xy = err_xy
+        self._last_action = a
         self._path_true.append(position.copy())
         self._k += 1
-        error = float(np.hypot(*err_xy))
-        terminated = self._k >= len(self.targets_mm) or not bool(res.ok[0])
+        terminated = self._k >= n or bool(fault)
+        self._needs_reset = terminated
+        reward = self.worst_reward * (n - k) if fault else -min(error, self._diagonal_mm)
         info = {
             "target_mm": target.copy(),
-            "command_mm": command.copy(),
+            "command_mm": command,
             "position_mm": position.copy(),
             "measured_mm": measured.copy(),
             "error_mm": error,
-            "true_error_mm": float(np.hypot(*true_xy)),
-            "error_xy_mm": err_xy.copy(),
-            "true_error_xy_mm": true_xy.copy(),
-            "tensions_N": res.tensions_N[0].copy(),
-            "slack": res.slack[0].copy(),
-            "measurements": int(self.rig.measurements),
+            "true_error_mm": float(np.hypot(true_xy[0], true_xy[1])),
+            "error_xy_mm": err_xy,
+            "true_error_xy_mm": true_xy,
+            "tensions_N": tensions.copy(),
+            "slack": slack.copy(),
+            "measurements": self._episode_measurements,
             "action_clipped": clipped,
             "step": k,
-            "ok": bool(res.ok[0]),
+            "ok": not fault,
         }
-        if not res.ok[0]:
-            info["fault"] = res.messages[0]
-        return self._observation(), -error, terminated, False, info
+        if fault:
+            info["fault"] = fault
+        return self._observation(), float(reward), terminated, False, info
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -227,7 +480,43 @@ class CompensationEnv(gym.Env):
         self._last_result = None
 
 
+class EpisodeTimeLimit(gym.wrappers.TimeLimit):
+    """A ``TimeLimit`` of the episode's number of targets, re-read at every reset (an episode of
+    ``reset(options={"trajectory": ...})`` may have another length).
+
+    Its ``spec`` is the env's, without a ``max_episode_steps``: the limit belongs to the entry
+    point, so ``gymnasium.make(env.spec)`` builds exactly one of them again.
+    """
+
+    def __init__(self, env: CompensationEnv) -> None:
+        super().__init__(env, max_episode_steps=len(env.unwrapped.targets_mm))
+
+    def reset(self, *, seed=None, options=None):
+        out = super().reset(seed=seed, options=options)
+        self._max_episode_steps = len(self.env.unwrapped.targets_mm)
+        return out
+
+    @property
+    def spec(self):
+        return self.env.spec
+
+
 def make_compensation_env(**kwargs) -> gym.Env:
-    """Registered entry point: the env under a TimeLimit of exactly its number of targets."""
-    env = CompensationEnv(**kwargs)
-    return gym.wrappers.TimeLimit(env, max_episode_steps=len(env.targets_mm))
+    """Entry point of ``cdpm_env/Compensation-v0``: a static-fidelity env (``"quasi_static"`` or
+    ``"kinematic"``) under an :class:`EpisodeTimeLimit`."""
+    fidelity = kwargs.setdefault("fidelity", "quasi_static")
+    if fidelity not in STATIC_FIDELITIES:
+        raise ValueError(f"cdpm_env/Compensation-v0: fidelity must be one of "
+                         f"{', '.join(STATIC_FIDELITIES)}, got {fidelity!r}"
+                         + (" (use cdpm_env/CompensationDynamic-v0)" if fidelity == "dynamic" else ""))
+    return EpisodeTimeLimit(CompensationEnv(**kwargs))
+
+
+def make_dynamic_compensation_env(**kwargs) -> gym.Env:
+    """Entry point of ``cdpm_env/CompensationDynamic-v0``: the pymunk fidelity only, under an
+    :class:`EpisodeTimeLimit`."""
+    fidelity = kwargs.setdefault("fidelity", "dynamic")
+    if fidelity != "dynamic":
+        raise ValueError(f"cdpm_env/CompensationDynamic-v0: fidelity must be 'dynamic', got "
+                         f"{fidelity!r} (use cdpm_env/Compensation-v0)")
+    return EpisodeTimeLimit(CompensationEnv(**kwargs))

@@ -161,6 +161,12 @@ class Rig:
         """The pulley friction state (delta and last command), carried across executes."""
         return self._play
 
+    @property
+    def velocity_mm_s(self) -> np.ndarray:
+        """The end-effector's velocity now, ``(2,)`` mm/s: the pymunk body's (dynamic fidelity),
+        zero for the static fidelities (their poses are equilibria)."""
+        return np.zeros(2) if self._sim is None else self._sim.velocity_mm_s
+
     def reset(self) -> None:
         """Return the friction state to the home pose: delta = 0, last command = the home command.
 
