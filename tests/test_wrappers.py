@@ -156,11 +156,14 @@ def test_measurement_counts_add_up():
     assert env.calibration_measurements == n_vertices
     calibration = N_STATIC + n_vertices
     assert info0["measurements"] == calibration
-    assert [i["measurements"] for i in infos] == [calibration + k for k in range(1, 51)]
+    # step infos count the episode's measurements (issue #14); the rig keeps the lifetime count
+    assert [i["measurements"] for i in infos] == list(range(1, 51))
+    assert env.unwrapped.rig.measurements == calibration + 50
     # a second episode on the same machine does not recalibrate: measurements keep counting
     info1, infos1 = run_episode(env, seed=2)
     assert info1["measurements"] == calibration + 50
-    assert infos1[-1]["measurements"] == calibration + 100
+    assert infos1[-1]["measurements"] == 50
+    assert env.unwrapped.rig.measurements == calibration + 100
     # the grid layer alone measures only its vertices
     alone = GridIDWCompensation(CompensationEnv(rig_seed=5), grid_mm=40.0)
     info0, infos = run_episode(alone)
