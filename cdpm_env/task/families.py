@@ -38,11 +38,11 @@ def _region(anchors_mm: np.ndarray, fraction: float) -> tuple[np.ndarray, np.nda
 
 
 def _line(rng, centre, half, n, min_length_mm):
-    while True:
-        a, b = centre + rng.uniform(-1.0, 1.0, size=(2, 2)) * half
-        if np.hypot(*(b - a)) >= min_length_mm:
-            s = np.linspace(0.0, 1.0, n)[:, None]
-            return a + s * (b - a)
+    a, b = centre + rng.uniform(-1.0, 1.0, size=(2, 2)) * half
+    if np.hypot(*(b - a)) < min_length_mm:
+        return None  # rejected
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    return a + s * (b - a)
 
 
 def _arc(rng, centre, half, n, radius_mm):
@@ -99,6 +99,8 @@ def random_trajectory(
             pts = _arc(rng, centre, half, n, radius_mm)
         else:
             pts = _spline(rng, centre, half, n, n_knots)
+        if pts is None:
+            continue
         in_box = np.all(np.abs(pts - centre) <= half)
         in_hull = np.all(pts @ hull[:, :2].T + hull[:, 2] <= -margin_mm)
         if in_box and in_hull:
