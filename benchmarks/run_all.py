@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("bench_kinematics", "bench_statics", "bench_dynamics", "bench_optimizers")
+BENCHMARKS = ("bench_kinematics", "bench_statics", "bench_dynamics", "bench_optimizers",
+              "bench_envs")
 
 
 def main() -> None:

@@ -163,7 +163,7 @@ def test_agents_have_their_own_registry():
     for algo in ALGOS:
         agent = agents.get(algo)
         assert isinstance(agent, RLAgent) and agent.hyper == QUICK_CONFIG[algo]
-    with pytest.raises(KeyError, match="available: ppo, sac, td3"):
+    with pytest.raises(KeyError, match="available: crossq, ppo, sac, td3, tqc"):
         agents.get("dqn")
 
 

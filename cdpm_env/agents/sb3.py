@@ -38,7 +38,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-ALGOS = ("ppo", "sac", "td3")
+ALGOS = ("ppo", "sac", "td3", "tqc", "crossq")
+#: Where each algorithm comes from: Stable-Baselines3, or sb3-contrib (TQC, CrossQ).
+CONTRIB_ALGOS = ("tqc", "crossq")
 
 #: Tiny configurations for tests: a few seconds per thousand steps.
 TINY_CONFIG: dict[str, dict[str, Any]] = {
@@ -49,28 +51,53 @@ TINY_CONFIG: dict[str, dict[str, Any]] = {
     "td3": {"learning_starts": 50, "buffer_size": 2_000, "batch_size": 32, "train_freq": 1,
             "net_arch": [32, 32], "learning_rate": 1e-3, "gamma": 0.5,
             "action_noise_sigma": 0.1},
+    "tqc": {"learning_starts": 50, "buffer_size": 2_000, "batch_size": 32, "train_freq": 1,
+            "net_arch": [32, 32], "learning_rate": 1e-3, "gamma": 0.5},
+    "crossq": {"learning_starts": 50, "buffer_size": 2_000, "batch_size": 32, "train_freq": 1,
+               "net_arch": [32, 32], "learning_rate": 1e-3, "gamma": 0.5},
 }
 
-#: Configurations of ``experiments.compare``: ``RLAgent(algo, **QUICK_CONFIG[algo])`` trained for
-#: ``DEFAULT_STEPS[algo]`` env steps takes <= ~20 s on the 2-core development machine (measured, see
-#: docs/optimizers.md). The task is close to a contextual bandit (a correction acts on the step it is
-#: given, apart from the friction hysteresis it leaves), hence the short horizon ``gamma``; a small
-#: initial exploration (``log_std_init``, ``action_noise_sigma``) because the corrections needed are a
-#: few mm, i.e. a few tenths of the action range.
+#: Configurations of ``experiments.compare``. Starting point: rl-baselines3-zoo's tuned
+#: hyper-parameters for Pendulum-v1, the closest continuous-control task of its YAML files
+#: (github.com/DLR-RM/rl-baselines3-zoo, commit 22e3ff2, ``hyperparams/{ppo,sac,td3,tqc,crossq}.yml``,
+#: key ``Pendulum-v1``): PPO n_envs 4, n_steps 1024, gae_lambda 0.95, gamma 0.9, n_epochs 10,
+#: learning_rate 1e-3, clip_range 0.2, ent_coef 0; SAC and TQC learning_rate 1e-3 (else SB3's
+#: defaults); TD3 gamma 0.98, learning_rate 1e-3, normal action noise 0.1, net_arch [400, 300];
+#: CrossQ policy_delay 2, net_arch [256, 256]. Deviations, for this task and machine: PPO's
+#: n_steps 256 per env (episodes are 50 steps, budgets tens of thousands) and log_std_init -1.5
+#: instead of gSDE (corrections of a few mm are a few tenths of the action range: a small
+#: initial exploration); the off-policy agents' gamma 0.5 (a correction acts on the step it is
+#: given, apart from the friction hysteresis it leaves: close to a contextual bandit),
+#: learning_starts 500, buffer 50,000 and 64 x 64 networks (SB3's 256 x 256 trains at ~70 steps/s
+#: on the shared 2 cores).
 QUICK_CONFIG: dict[str, dict[str, Any]] = {
-    "ppo": {"n_steps": 500, "batch_size": 100, "n_epochs": 10, "learning_rate": 1e-3,
-            "gamma": 0.5, "gae_lambda": 0.9, "net_arch": [64, 64], "log_std_init": -1.5},
-    "sac": {"learning_starts": 200, "buffer_size": 20_000, "batch_size": 64, "train_freq": 1,
+    "ppo": {"n_envs": 4, "n_steps": 256, "batch_size": 64, "n_epochs": 10, "learning_rate": 1e-3,
+            "gamma": 0.9, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
+            "net_arch": [64, 64], "log_std_init": -1.5},
+    "sac": {"learning_starts": 500, "buffer_size": 50_000, "batch_size": 64, "train_freq": 1,
             "learning_rate": 1e-3, "gamma": 0.5, "net_arch": [64, 64]},
-    "td3": {"learning_starts": 200, "buffer_size": 20_000, "batch_size": 64, "train_freq": 1,
+    "td3": {"learning_starts": 500, "buffer_size": 50_000, "batch_size": 64, "train_freq": 1,
             "learning_rate": 1e-3, "gamma": 0.5, "net_arch": [64, 64],
             "action_noise_sigma": 0.1},
+    "tqc": {"learning_starts": 500, "buffer_size": 50_000, "batch_size": 64, "train_freq": 1,
+            "learning_rate": 1e-3, "gamma": 0.5, "net_arch": [64, 64]},
+    "crossq": {"learning_starts": 500, "buffer_size": 50_000, "batch_size": 64, "train_freq": 1,
+               "learning_rate": 1e-3, "gamma": 0.5, "net_arch": [64, 64], "policy_delay": 2},
 }
 
-#: Env steps of one quick training (``experiments.compare`` uses them unless told otherwise).
-DEFAULT_STEPS: dict[str, int] = {"ppo": 12_000, "sac": 4_000, "td3": 5_000}
+#: Env steps of one training in ``experiments.compare`` (unless told otherwise).
+DEFAULT_STEPS: dict[str, int] = {"ppo": 20_480, "sac": 5_000, "td3": 5_000, "tqc": 5_000,
+                                 "crossq": 5_000}
+
+#: Keys of ``hyper`` that configure the vector env rather than the SB3 model.
+VEC_KEYS = ("n_envs", "vec_env")
+
 
 def _sb3_class(algo: str):
+    if algo in CONTRIB_ALGOS:
+        import sb3_contrib
+
+        return {"tqc": sb3_contrib.TQC, "crossq": sb3_contrib.CrossQ}[algo]
     import stable_baselines3
 
     return {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC,
@@ -138,6 +165,10 @@ class TrainResult:
     episode_lengths : (E,) steps of those episodes.
     episode_mean_error_mm : (E,) mean measured error over each episode's steps (the learning curve).
     wall_s : wall time of the training (model construction + learning), s.
+    n_envs : sub-envs trained on; with more than 1 they were copies, and the env given to
+        ``train`` took none of the steps.
+
+    The episode records are SB3's ``Monitor``'s, in the order the episodes ended.
     """
 
     algo: str
@@ -147,6 +178,7 @@ class TrainResult:
     episode_lengths: np.ndarray = field(repr=False)
     episode_mean_error_mm: np.ndarray = field(repr=False)
     wall_s: float
+    n_envs: int = 1
 
     @property
     def steps_per_s(self) -> float:
@@ -178,55 +210,54 @@ class Corrections(NamedTuple):
 # --------------------------------------------------------------------------------- wrappers
 
 
-def _recorder_class():
-    import gymnasium as gym
+def _monitored(env):
+    """SB3's ``Monitor``: per-episode return, length and (from the env's info) mean error."""
+    from stable_baselines3.common.monitor import Monitor
 
-    class _Recorder(gym.Wrapper):
-        """Counts env steps and records per-episode returns, lengths and mean errors."""
-
-        def __init__(self, env):
-            super().__init__(env)
-            self.steps = 0
-            self.returns: list[float] = []
-            self.lengths: list[int] = []
-            self.mean_errors: list[float] = []
-            self._ret = 0.0
-            self._len = 0
-            self._err = 0.0
-
-        def reset(self, **kwargs):
-            self._ret, self._len, self._err = 0.0, 0, 0.0
-            return self.env.reset(**kwargs)
-
-        def step(self, action):
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            self.steps += 1
-            self._ret += float(reward)
-            self._len += 1
-            self._err += float(info.get("error_mm", -float(reward)))
-            if terminated or truncated:
-                self.returns.append(self._ret)
-                self.lengths.append(self._len)
-                self.mean_errors.append(self._err / self._len)
-            return obs, reward, terminated, truncated, info
-
-    return _Recorder
+    return Monitor(env, info_keywords=("episode_mean_error_mm",))
 
 
-def _stop_at_class():
+def _env_copies(blob: bytes, n: int) -> list:
+    """``n`` factories of independent copies of a pickled env (each one a Monitor)."""
+    import pickle
+
+    return [lambda: _monitored(pickle.loads(blob)) for _ in range(n)]
+
+
+def _episode_log_class():
     from stable_baselines3.common.callbacks import BaseCallback
 
-    class _StopAt(BaseCallback):
-        """Stops learning as soon as ``budget`` env steps have been taken."""
+    class _EpisodeLog(BaseCallback):
+        """Collects the Monitor's episode records (``info["episode"]``) in the order the episodes
+        end, and stops learning once ``budget`` env steps have been taken (``budget=None``: never)."""
 
-        def __init__(self, budget: int):
+        def __init__(self, budget: int | None):
             super().__init__()
             self.budget = budget
+            self.errors: dict[int, list[float]] = {}
 
         def _on_step(self) -> bool:
-            return self.num_timesteps < self.budget
+            for j, info in enumerate(self.locals["infos"]):
+                ep = info.get("episode")
+                if ep is not None:
+                    self.errors.setdefault(j, []).append(float(ep["episode_mean_error_mm"]))
+            return self.budget is None or self.num_timesteps < self.budget
 
-    return _StopAt
+        def episodes(self, vec_env) -> np.ndarray:
+            """(E, 3): return, length, mean error of every finished episode, in the order they
+            ended (sub-envs step in lockstep: by the end step within its env, then env index).
+            Returns and lengths are the Monitor's own (unrounded) lists."""
+            rows = []
+            for j, (returns, lengths) in enumerate(zip(vec_env.get_attr("episode_returns"),
+                                                       vec_env.get_attr("episode_lengths"))):
+                errors = self.errors.get(j, [])
+                ends = np.cumsum(lengths)
+                rows += [(int(e), j, float(r), int(n), errors[i])
+                         for i, (e, r, n) in enumerate(zip(ends, returns, lengths))]
+            rows.sort(key=lambda row: (row[0], row[1]))
+            return np.array([row[2:] for row in rows], dtype=np.float64).reshape(-1, 3)
+
+    return _EpisodeLog
 
 
 # ------------------------------------------------------------------------------------ agent
@@ -261,6 +292,13 @@ class RLAgent:
         if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
             raise ValueError(f"torch_threads: expected an int >= 1, got {threads!r}")
         self.torch_threads = int(threads)
+        n_envs = hyper.get("n_envs", 1)
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs: expected an int >= 1, got {n_envs!r}")
+        self.n_envs = int(n_envs)
+        self.vec_env = hyper.get("vec_env", "dummy")
+        if self.vec_env not in ("dummy", "subproc"):
+            raise ValueError(f"vec_env: expected 'dummy' or 'subproc', got {self.vec_env!r}")
         self.hyper = dict(hyper)
         self.model = None  # the SB3 model after train()
         self._env_config: dict[str, Any] | None = None
@@ -269,7 +307,7 @@ class RLAgent:
         return f"RLAgent({self.algo!r}, torch_threads={self.torch_threads}, **{self.hyper!r})"
 
     def _build(self, vec_env, seed: int):
-        hyper = dict(self.hyper)
+        hyper = {k: v for k, v in self.hyper.items() if k not in VEC_KEYS}
         policy = hyper.pop("policy", "MlpPolicy")
         policy_kwargs = dict(hyper.pop("policy_kwargs", None) or {})
         if "net_arch" in hyper:
@@ -285,19 +323,38 @@ class RLAgent:
         return _sb3_class(self.algo)(policy, vec_env, seed=seed, device="cpu", verbose=0,
                                      policy_kwargs=policy_kwargs or None, **hyper)
 
+    def _vec_env(self, env):
+        """SB3's vector env of ``n_envs`` monitored envs: ``env`` itself when ``n_envs`` is 1,
+        else independent copies of it (pickled: same rig, calibrated layers and all); their
+        ``reset`` seeds are SB3's, ``seed + i``."""
+        from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+        if self.n_envs == 1:
+            fns = [lambda: _monitored(env)]
+        else:
+            import pickle
+
+            fns = _env_copies(pickle.dumps(env), self.n_envs)
+        if self.vec_env == "subproc":
+            return SubprocVecEnv(fns, start_method="spawn")
+        return DummyVecEnv(fns)
+
     def train(self, env, total_timesteps: int, seed: int) -> TrainResult:
         """Train a fresh model for exactly ``total_timesteps`` env steps, seeded by ``seed``.
 
-        ``env`` is a Gymnasium env (used as is: training leaves it mid-episode, reset it before
-        use) or a zero-argument callable returning one. PPO learns on full rollouts of ``n_steps``;
-        if the budget is not a multiple of ``n_steps``, the remaining steps are taken (and counted)
-        but not learnt from. SAC/TD3: the last step of the budget is taken but not stored.
+        ``env`` is a Gymnasium env or a zero-argument callable returning one. With ``n_envs``
+        = 1 it is trained on as is (training leaves it mid-episode: reset it before use); with
+        more, on ``n_envs`` copies of it (the env itself is not stepped), and the budget must be
+        a multiple of ``n_envs``. PPO learns on full rollouts of ``n_steps * n_envs``; if the
+        budget is not a multiple of that, the remaining steps are taken (and counted) but not
+        learnt from. SAC/TD3/TQC/CrossQ: the last step of the budget is taken but not stored.
         """
         import gymnasium as gym
-        from stable_baselines3.common.vec_env import DummyVecEnv
 
         budget = _check_steps(total_timesteps)
         seed = _check_seed(seed)
+        if budget % self.n_envs:
+            raise ValueError(f"total_timesteps: {budget} is not a multiple of n_envs={self.n_envs}")
         if not isinstance(env, gym.Env):
             if not callable(env):
                 raise TypeError(f"env: expected a gymnasium.Env or a callable returning one, "
@@ -306,31 +363,38 @@ class RLAgent:
             if not isinstance(env, gym.Env):
                 raise TypeError(f"env: the factory returned {type(env).__name__}, not a gymnasium.Env")
         self._env_config = _env_config(env)
-        recorder = _recorder_class()(env)
-        stop = _stop_at_class()(budget)
         t0 = time.perf_counter()
         with _torch_session(self.torch_threads):
-            vec_env = DummyVecEnv([lambda: recorder])
-            model = self._build(vec_env, seed)
-            if self.algo == "ppo":
-                full = budget - budget % model.n_steps
-                if full:
-                    model.learn(total_timesteps=full)
-                if budget > full:
-                    model.learn(total_timesteps=budget - full, callback=stop,
-                                reset_num_timesteps=full == 0)
-            else:
-                model.learn(total_timesteps=budget, callback=stop)
+            vec_env = self._vec_env(env)
+            try:
+                model = self._build(vec_env, seed)
+                log = _episode_log_class()(None)
+                if self.algo == "ppo":
+                    rollout = model.n_steps * self.n_envs
+                    full = budget - budget % rollout
+                    if full:
+                        model.learn(total_timesteps=full, callback=log)
+                    if budget > full:
+                        log.budget = budget
+                        model.learn(total_timesteps=budget - full, callback=log,
+                                    reset_num_timesteps=full == 0)
+                else:
+                    log.budget = budget
+                    model.learn(total_timesteps=budget, callback=log)
+                steps = int(model.num_timesteps)
+                episodes = log.episodes(vec_env)
+            finally:
+                vec_env.close()
         wall = time.perf_counter() - t0
-        if recorder.steps != budget:  # pragma: no cover - guarded by the callback
-            raise RuntimeError(f"took {recorder.steps} env steps for a budget of {budget}")
+        if steps != budget:  # pragma: no cover - guarded by the callback
+            raise RuntimeError(f"took {steps} env steps for a budget of {budget}")
         self.model = model
         return TrainResult(
-            algo=self.algo, seed=seed, steps=recorder.steps,
-            episode_rewards=np.array(recorder.returns, dtype=np.float64),
-            episode_lengths=np.array(recorder.lengths, dtype=np.int64),
-            episode_mean_error_mm=np.array(recorder.mean_errors, dtype=np.float64),
-            wall_s=wall,
+            algo=self.algo, seed=seed, steps=steps,
+            episode_rewards=episodes[:, 0].copy(),
+            episode_lengths=episodes[:, 1].astype(np.int64),
+            episode_mean_error_mm=episodes[:, 2].copy(),
+            wall_s=wall, n_envs=self.n_envs,
         )
 
     def _require_model(self):

@@ -168,7 +168,9 @@ class CompensationEnv(gym.Env):
     ``step``: ``target_mm`` (2,), ``command_mm`` (m,) the drive lengths sent, ``position_mm``
     (2,) true pose, ``measured_mm`` (2,), ``error_mm`` (measured error, float),
     ``true_error_mm``, ``error_xy_mm``, ``true_error_xy_mm``, ``tensions_N`` (m,), ``slack``
-    (m,) bool, ``measurements`` (rig measurements of this episode so far), ``action_clipped``,
+    (m,) bool, ``measurements`` (rig measurements of this episode so far),
+    ``episode_mean_error_mm`` (mean measured error of the episode's steps so far; SB3's
+    ``Monitor(info_keywords=...)`` records it at the episode's end), ``action_clipped``,
     ``step`` (k), ``ok``, and ``fault`` when not ok. A command that is not executed repeats the
     previous step's pose, tensions and slack (the frame centre, 0 N and no slack at k = 0).
     ``reset``: ``measurements`` (0) and ``rig_measurements``, the rig's lifetime count
@@ -310,6 +312,7 @@ class CompensationEnv(gym.Env):
         m = self.mechanism.m
         self._k = 0
         self._episode_measurements = 0
+        self._episode_error_sum_mm = 0.0
         self._last_action = np.zeros(m)
         self._last_error_xy = np.zeros(2)
         self._last_velocity = np.zeros(2)
@@ -428,6 +431,7 @@ class CompensationEnv(gym.Env):
         true_xy = position - target
         error = float(np.hypot(err_xy[0], err_xy[1]))
         self._last_error_xy = err_xy
+        self._episode_error_sum_mm += error
         self._last_action = a
         self._path_true.append(position.copy())
         self._k += 1
@@ -446,6 +450,7 @@ class CompensationEnv(gym.Env):
             "tensions_N": tensions.copy(),
             "slack": slack.copy(),
             "measurements": self._episode_measurements,
+            "episode_mean_error_mm": self._episode_error_sum_mm / (k + 1),
             "action_clipped": clipped,
             "step": k,
             "ok": not fault,
