@@ -26,8 +26,13 @@ from experiments.methods import (
     PAPER_BUDGET,
     PER_POINT_BUDGET,
     QUICK_PER_POINT_BUDGET,
+    RESIDUAL_MAX_CORRECTION_MM,
     parse_method,
 )
+
+#: The training trajectories of the learning agents (a new path per episode); they are scored
+#: on the cell's trajectory, which they never trained on.
+AGENT_TRAINING_TRAJECTORY = "random"
 
 
 @dataclass(frozen=True)
@@ -70,8 +75,14 @@ def _scenario_fingerprint(scenario: str) -> str:
 def build_env(spec: CellSpec):
     """The env of the cell with the method's compensator layers (not yet reset)."""
     method = parse_method(spec.method)
+    agent_kwargs = {}
+    if method.agent is not None:  # trains on the random family; run_cell then sets the cell's
+        agent_kwargs["trajectory"] = AGENT_TRAINING_TRAJECTORY
+        if method.residual:
+            agent_kwargs["max_correction_mm"] = RESIDUAL_MAX_CORRECTION_MM
     env = CompensationEnv(
-        scenario=spec.scenario, trajectory=spec.trajectory, rig_seed=spec.seed, fidelity=spec.fidelity
+        **{"scenario": spec.scenario, "trajectory": spec.trajectory, "rig_seed": spec.seed,
+           "fidelity": spec.fidelity, **agent_kwargs}
     )
     layered = env
     if method.base in ("geometric",) or method.kind == "optimiser":
@@ -154,17 +165,21 @@ def run_cell(spec: CellSpec) -> dict:
     env, layered = build_env(spec)
     policy = None
     evaluations = 0
-    if method.kind == "agent":
+    training = None
+    if method.agent is not None:
         from cdpm_env.agents.sb3 import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
 
-        steps = spec.rl_steps or DEFAULT_STEPS[method.base]
-        agent = RLAgent(method.base, **QUICK_CONFIG[method.base])
-        agent.train(layered, total_timesteps=steps, seed=spec.seed)
+        steps = spec.rl_steps or DEFAULT_STEPS[method.agent]
+        agent = RLAgent(method.agent, **QUICK_CONFIG[method.agent])
+        training = agent.train(layered, total_timesteps=steps, seed=spec.seed)
         policy = agent
         evaluations = steps
+        env.set_trajectory(spec.trajectory)  # scored on the held-out trajectory, same rig
     layered.reset(seed=spec.seed)
     measurements = int(env.rig.measurements)
-    if method.kind != "agent":
+    if training is not None and training.n_envs > 1:
+        measurements += training.steps  # trained on copies of the env: count their steps
+    if method.agent is None:
         evaluations = _evaluations(layered)
     wall_s = time.perf_counter() - t0
 
@@ -192,6 +207,9 @@ def run_cell(spec: CellSpec) -> dict:
     history = _first_layer_history(layered)
     if history is not None:
         record["history"] = history
+    if training is not None:  # the learning curve: mean error of each training episode
+        record["training_episode_mean_error_mm"] = training.episode_mean_error_mm.tolist()
+        record["training_episode_end_step"] = training.episode_end_steps.tolist()
     return record
 
 
@@ -224,15 +242,13 @@ def build_cells(methods, scenarios, seeds, trajectories, quick: bool) -> list[Ce
     """The cells of a comparison: methods x scenarios x seeds x trajectories, then the paper's.
 
     Quick: 1000 evaluations per target and 5 evaluation runs; full: 3000 and 10 (ISO 9283).
-    Learning agents run on the first (main) trajectory only.
+    Learning agents train on the random family and are scored on every trajectory (held out).
     """
     budget = QUICK_PER_POINT_BUDGET if quick else PER_POINT_BUDGET
     n_runs = 5 if quick else 10
     main = [
         CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, budget=budget, n_runs=n_runs)
         for sc in scenarios for m in methods for s in seeds for t in trajectories
-        # a learning agent trains per trajectory (tens of seconds): only on the main one
-        if t == trajectories[0] or parse_method(m).kind != "agent"
     ]
     extra = [c for c in paper_cells(scenarios[0], [int(s) for s in seeds], quick) if c not in main]
     return main + extra

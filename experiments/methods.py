@@ -11,8 +11,16 @@ Kinds of base method:
 - ``identification``: a compensator that identifies a model from rig measurements and inverts it;
 - ``optimiser``: identification as ``geometric``, then a per-point correction found by a black-box
   optimiser of :mod:`optimizers` (budget: objective evaluations per target);
-- ``agent``: a Stable-Baselines3 agent of :mod:`cdpm_env.agents` trained on the rig (budget: env
-  steps, each a rig measurement).
+- ``agent``: a Stable-Baselines3 (or sb3-contrib) agent of :mod:`cdpm_env.agents` trained on the
+  rig of the cell, on the random trajectory family (:mod:`cdpm_env.task.families`, a new line, arc
+  or spline per episode), and scored on the cell's held-out trajectory (budget: env steps, each a
+  rig measurement).
+
+Layers: ``+idw<G>`` (grid IDW) and the agent layers ``+ppo``, ``+sac``, ``+td3``, ``+tqc``,
+``+crossq``: a residual agent that learns on top of the compensator below it (``geometric+ppo``,
+``best+sac``), trained and scored as an ``agent`` method, with actions of at most
+``RESIDUAL_MAX_CORRECTION_MM``. An agent layer is the last layer, and does not go on top of
+``+idw`` (the grid is measured around one trajectory; the training paths change every episode).
 """
 
 from __future__ import annotations
@@ -21,12 +29,17 @@ import re
 from dataclasses import dataclass
 
 import optimizers
+from cdpm_env.agents.sb3 import ALGOS as AGENT_ALGOS
 from cdpm_env.agents.sb3 import DEFAULT_STEPS as AGENT_STEPS
 from cdpm_env.compensation.layers import DEFAULT_PER_POINT_BUDGET
 
 #: Objective evaluations per target of the per-point problems (full and ``--quick`` runs).
 PER_POINT_BUDGET = DEFAULT_PER_POINT_BUDGET
 QUICK_PER_POINT_BUDGET = 1000
+#: ``max_correction_mm`` of a residual agent's env (an action of 1): the compensators below it
+#: leave errors of a few tenths of a mm to about 2.5 mm (measured: ``geometric`` AT_p 2.4-2.6 mm,
+#: ``best`` 0.3 mm on rig 0), so a finer action scale than the bare agents' 15 mm.
+RESIDUAL_MAX_CORRECTION_MM = 5.0
 #: ISSA's settings in the paper (Section 3.2.2): population 30, 500 iterations.
 PAPER_BUDGET = optimizers.DEFAULT_BUDGET
 
@@ -73,10 +86,13 @@ _BASES = (
     _optimiser("random", "as 'issa' with uniform random search"),
     _optimiser("pso", "as 'issa' with particle swarm optimisation"),
     _optimiser("lsq", "as 'issa' with scipy.optimize.least_squares on the residual vector"),
-    _agent("ppo", "Stable-Baselines3 PPO trained on the rig (every training step is a "
-           "measurement); its policy gives the correction per target"),
+    _agent("ppo", "Stable-Baselines3 PPO trained on the rig on random lines, arcs and splines "
+           "(every training step is a measurement), scored on the held-out trajectory; its "
+           "policy gives the correction per target"),
     _agent("sac", "Stable-Baselines3 SAC, as 'ppo'"),
     _agent("td3", "Stable-Baselines3 TD3, as 'ppo'"),
+    _agent("tqc", "sb3-contrib TQC (truncated quantile critics), as 'ppo'"),
+    _agent("crossq", "sb3-contrib CrossQ (batch-normalised critics, no target network), as 'ppo'"),
     BaseMethod("best", "identification", "the project's strongest pipeline: elastostatic "
                "identification (stretch, gravity, pretension, friction direction) from planned "
                "measurements, direction-aware compensation", 40, "planned poses"),
@@ -86,6 +102,10 @@ LAYERS: dict[str, Layer] = {
     "idw": Layer("idw", "grid-IDW in cable-length space (Eq. 26-29) on a G mm grid (G = 40, 20, 10 "
                  "as in Section 4.4); the grid vertices are measured with the commands below it",
                  "grid size G in mm"),
+    **{algo: Layer(algo, f"a residual {algo.upper()} agent learning on top of X's commands, "
+                   f"actions of at most {RESIDUAL_MAX_CORRECTION_MM:g} mm (trained as the "
+                   f"'{algo}' method)", "")
+       for algo in AGENT_ALGOS},
 }
 assert {m.name for m in _BASES if m.kind == "optimiser"} == set(optimizers.available())
 
@@ -100,7 +120,10 @@ def method_help() -> dict[str, str]:
     out = {m.name: m.help + (f" (default budget {m.budget} {m.budget_unit})" if m.budget else "")
            for m in _BASES}
     for layer in LAYERS.values():
-        out[f"X+{layer.prefix}G"] = f"method X, then {layer.help}; G: {layer.parameter}"
+        if layer.parameter:
+            out[f"X+{layer.prefix}G"] = f"method X, then {layer.help}; G: {layer.parameter}"
+        else:
+            out[f"X+{layer.prefix}"] = f"method X, then {layer.help}"
     return out
 
 
@@ -119,7 +142,9 @@ TRAJECTORIES = ("line", "circle")
 QUICK_TRAJECTORIES = ("line",)
 QUICK_SEEDS = (0, 1, 2)
 
-_LAYER = re.compile(r"\+(?P<prefix>[a-z]+)(?P<param>\d+(\.\d+)?)?")
+# the layer prefixes spelt out (longest first), since an agent's name may end in a digit ("td3")
+_LAYER = re.compile(r"\+(?P<prefix>" + "|".join(sorted(LAYERS, key=len, reverse=True))
+                    + r")(?P<param>\d+(\.\d+)?)?")
 
 
 @dataclass(frozen=True)
@@ -135,13 +160,27 @@ class MethodSpec:
         return REGISTRY[self.base].kind
 
     @property
+    def agent(self) -> str | None:
+        """The learning agent of the method: the base (``"ppo"``), an agent layer
+        (``"geometric+ppo"``: ``"ppo"``), or None."""
+        if self.kind == "agent":
+            return self.base
+        return next((p for p, _ in self.layers if p in AGENT_ALGOS), None)
+
+    @property
+    def residual(self) -> bool:
+        """True for an agent layer on top of a compensator (``geometric+ppo``)."""
+        return self.agent is not None and self.kind != "agent"
+
+    @property
     def grid_mm(self) -> float | None:
         """The grid size of the IDW layer, or None without one."""
         return next((p for prefix, p in self.layers if prefix == "idw"), None)
 
 
 def _unknown(name: str) -> ValueError:
-    layers = ", ".join(f"+{p}<{layer.parameter}>" for p, layer in LAYERS.items())
+    layers = ", ".join(f"+{p}<{layer.parameter}>" if layer.parameter else f"+{p}"
+                       for p, layer in LAYERS.items())
     return ValueError(f"unknown method {name!r}; valid: {', '.join(BASE_METHODS)}, "
                       f"each optionally followed by {layers}")
 
@@ -158,8 +197,19 @@ def parse_method(name: str) -> MethodSpec:
         if not m or m.group("prefix") not in LAYERS:
             raise _unknown(name)
         param = float(m.group("param")) if m.group("param") is not None else None
-        if m.group("prefix") == "idw" and (param is None or param <= 0):
+        prefix = m.group("prefix")
+        if prefix == "idw" and (param is None or param <= 0):
             raise ValueError(f"method {name!r}: the grid size must be > 0")
-        layers.append((m.group("prefix"), param))
+        if prefix in AGENT_ALGOS:
+            if param is not None:
+                raise ValueError(f"method {name!r}: the agent layer +{prefix} takes no number")
+            if REGISTRY[base].kind == "agent" or any(p in AGENT_ALGOS for p, _ in layers):
+                raise ValueError(f"method {name!r}: one learning agent per method")
+            if any(p == "idw" for p, _ in layers):
+                raise ValueError(f"method {name!r}: an agent layer does not go on top of +idw "
+                                 f"(its grid is measured around one trajectory)")
+        elif any(p in AGENT_ALGOS for p, _ in layers):
+            raise ValueError(f"method {name!r}: the agent layer must be the last layer")
+        layers.append((prefix, param))
         pos = m.end()
     return MethodSpec(name=text, base=base, layers=tuple(layers))

@@ -194,3 +194,69 @@ def test_validation():
         agent.train(make_env(), 10, seed=None)
     with pytest.raises(TypeError, match="env"):
         agent.train(42, 10, seed=0)
+
+
+# ------------------------------------------------- vector envs, contrib agents, generalisation
+
+
+def test_vector_env_copies_take_the_budget_and_subproc_equals_dummy():
+    """n_envs copies of the env (pickled), in lockstep: the budget is shared, the env given to
+    train() takes none of it, and SubprocVecEnv trains bit-identically to DummyVecEnv."""
+    params, curves = {}, {}
+    for vec in ("dummy", "subproc"):
+        env = make_env()
+        agent = RLAgent("ppo", **{**TINY_CONFIG["ppo"], "n_envs": 2, "vec_env": vec})
+        res = agent.train(env, 256, seed=4)
+        assert res.steps == 256 and res.n_envs == 2
+        assert env.rig.measurements == 0  # the copies measured, not the env itself
+        # 2 envs x 128 steps: each finished 2 episodes of 50 steps, ended at steps 100 and 200
+        assert res.episode_lengths.tolist() == [50] * 4
+        assert res.episode_end_steps.tolist() == [100, 100, 200, 200]
+        params[vec] = policy_params(agent)
+        curves[vec] = res.episode_rewards
+    assert_same_params(params["dummy"], params["subproc"])
+    np.testing.assert_array_equal(curves["dummy"], curves["subproc"])
+    with pytest.raises(ValueError, match="multiple of n_envs"):
+        RLAgent("ppo", **{**TINY_CONFIG["ppo"], "n_envs": 3}).train(make_env(), 100, seed=0)
+
+
+@pytest.mark.parametrize("algo", ["tqc", "crossq"])
+def test_sb3_contrib_agents_train_with_the_exact_budget(algo):
+    agent = RLAgent(algo, **TINY_CONFIG[algo])
+    res = agent.train(make_env(), 120, seed=1)
+    assert res.steps == 120 and res.episode_lengths.tolist() == [50, 50]
+    actions = agent.corrections(make_env(), seed=0).actions
+    assert actions.shape == (50, M) and np.all(np.abs(actions) <= 1.0)
+    type_name = type(agent.model).__name__
+    assert type_name == {"tqc": "TQC", "crossq": "CrossQ"}[algo]
+
+
+def test_monitor_records_match_the_env_infos():
+    """The episode records (SB3's Monitor) against the env's own per-step infos."""
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(make_env(trajectory=[[0.0, 0.0], [40.0, 10.0], [80.0, 20.0]]),
+                  info_keywords=("episode_mean_error_mm",))
+    env.reset(seed=0)
+    errors, rewards = [], []
+    for a in np.random.default_rng(0).uniform(-0.2, 0.2, size=(3, M)).astype(np.float32):
+        _, r, _, _, info = env.step(a)
+        errors.append(info["error_mm"])
+        rewards.append(r)
+    assert info["episode"]["l"] == 3
+    assert info["episode_mean_error_mm"] == pytest.approx(np.mean(errors), rel=1e-15)
+    assert env.get_episode_rewards() == [pytest.approx(-sum(errors), rel=1e-15)]
+
+
+def test_ppo_trained_on_random_paths_generalises_to_the_held_out_line():
+    """Trained only on the random family (lines, arcs, splines), scored on the ISO line it never
+    saw. Measured over seeds 0-5 on geometric_only, 1500 steps: mean error 0.31-0.54 mm against
+    the zero action's 5.36 mm (0.06-0.10 of it); asserted below 0.3 of it on 3 seeds."""
+    for seed in range(3):
+        env = CompensationEnv(scenario="geometric_only", trajectory="random", rig_seed=0)
+        agent = RLAgent("ppo", **TINY_CONFIG["ppo"])
+        agent.train(env, 1500, seed=seed)
+        env.set_trajectory("line")
+        policy = float(np.mean(agent.corrections(env, seed=100).error_mm))
+        zero = zero_action_error(env, seed=100)
+        assert policy < 0.3 * zero, (seed, policy, zero)

@@ -165,6 +165,8 @@ class TrainResult:
     episode_lengths : (E,) steps of those episodes.
     episode_mean_error_mm : (E,) mean measured error over each episode's steps (the learning curve).
     wall_s : wall time of the training (model construction + learning), s.
+    episode_end_steps : (E,) env steps (all sub-envs) taken when each episode ended: the x axis
+        of a learning curve.
     n_envs : sub-envs trained on; with more than 1 they were copies, and the env given to
         ``train`` took none of the steps.
 
@@ -179,6 +181,7 @@ class TrainResult:
     episode_mean_error_mm: np.ndarray = field(repr=False)
     wall_s: float
     n_envs: int = 1
+    episode_end_steps: np.ndarray = field(default=None, repr=False)
 
     @property
     def steps_per_s(self) -> float:
@@ -244,18 +247,20 @@ def _episode_log_class():
             return self.budget is None or self.num_timesteps < self.budget
 
         def episodes(self, vec_env) -> np.ndarray:
-            """(E, 3): return, length, mean error of every finished episode, in the order they
-            ended (sub-envs step in lockstep: by the end step within its env, then env index).
-            Returns and lengths are the Monitor's own (unrounded) lists."""
+            """(E, 4): return, length, mean error and end step (env steps of all sub-envs so far)
+            of every finished episode, in the order they ended (the sub-envs step in lockstep:
+            by the end step within its env, then env index). Returns and lengths are the
+            Monitor's own (unrounded) lists."""
+            n_envs = vec_env.num_envs
             rows = []
             for j, (returns, lengths) in enumerate(zip(vec_env.get_attr("episode_returns"),
                                                        vec_env.get_attr("episode_lengths"))):
                 errors = self.errors.get(j, [])
                 ends = np.cumsum(lengths)
-                rows += [(int(e), j, float(r), int(n), errors[i])
+                rows += [(int(e), j, float(r), int(n), errors[i], int(e) * n_envs)
                          for i, (e, r, n) in enumerate(zip(ends, returns, lengths))]
             rows.sort(key=lambda row: (row[0], row[1]))
-            return np.array([row[2:] for row in rows], dtype=np.float64).reshape(-1, 3)
+            return np.array([row[2:] for row in rows], dtype=np.float64).reshape(-1, 4)
 
     return _EpisodeLog
 
@@ -394,6 +399,7 @@ class RLAgent:
             episode_rewards=episodes[:, 0].copy(),
             episode_lengths=episodes[:, 1].astype(np.int64),
             episode_mean_error_mm=episodes[:, 2].copy(),
+            episode_end_steps=episodes[:, 3].astype(np.int64),
             wall_s=wall, n_envs=self.n_envs,
         )
 

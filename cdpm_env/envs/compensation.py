@@ -282,6 +282,15 @@ class CompensationEnv(gym.Env):
         self._spec = value
 
     # --- targets ---------------------------------------------------------------------------
+    def set_trajectory(self, trajectory: Any) -> None:
+        """The trajectory of the following episodes (from the next ``reset`` on), validated now.
+
+        E.g. an agent trained on ``"random"`` then scored on ``"circle"`` on the same env, rig
+        and compensator layers (which keep their calibration: the rig is the same)."""
+        self._resolve(trajectory, np.random.default_rng(0))
+        self.trajectory = trajectory
+        self._episode_override = True  # the next reset sets the targets
+
     @property
     def worst_reward(self) -> float:
         """The worst reward of one step, -D (minus the frame diagonal, mm)."""
