@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import stats
+from experiments import agent_plots, stats
 from experiments.cache import atomic_write
 
 #: The scalar fields of a record, in CSV column order (extra scalar fields follow, sorted).
@@ -422,6 +422,9 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
             files += [p] if p else []
             p = plot_convergence(records, out_dir / f"convergence{tag}_{tt}.png", scenario=scn,
                                  trajectory=traj, seed=seed)
+            files += [p] if p else []
+            p = agent_plots.plot_training_curves(records, out_dir / f"training{tag}_{tt}.png",
+                                                 scenario=scn, trajectory=traj)
             files += [p] if p else []
             if best:
                 p = render_rig(records, out_dir / f"rig{tag}_{tt}.png", best, scenario=scn,

@@ -260,3 +260,19 @@ def test_ppo_trained_on_random_paths_generalises_to_the_held_out_line():
         policy = float(np.mean(agent.corrections(env, seed=100).error_mm))
         zero = zero_action_error(env, seed=100)
         assert policy < 0.3 * zero, (seed, policy, zero)
+
+
+def test_training_curve_plot(tmp_path):
+    from experiments.agent_plots import moving_mean, plot_training_curves
+
+    np.testing.assert_allclose(moving_mean([1.0, 3.0, 5.0, 7.0], 2), [1.0, 2.0, 4.0, 6.0])
+    rec = {"method": "geometric+ppo", "scenario": "li2023", "trajectory": "circle", "seed": 0,
+           "training_episode_mean_error_mm": [3.0, 2.5, 2.0],
+           "training_episode_end_step": [200, 200, 400]}
+    other = {"method": "geometric", "scenario": "li2023", "trajectory": "circle", "seed": 0}
+    path = plot_training_curves([rec, other], tmp_path / "t.png", scenario="li2023",
+                                trajectory="circle")
+    assert path is not None and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_training_curves([other], tmp_path / "n.png", scenario="li2023",
+                                trajectory="circle") is None
+    assert not (tmp_path / "n.png").exists()
