@@ -22,7 +22,8 @@ Protocol, per rig seed, speed and method:
    (linear interpolation of the 1 ms states) and adds its noise (the scenario's sigma per axis,
    from ``default_rng(seed)``). The error of a frame at time t is its distance to the circle at t.
 4. Reported: AT_p along the run (the largest frame error, ISO 9283 path accuracy of one run on
-   measured frames), the mean frame error, the true (noise-free) largest error, and the **lag**:
+   measured frames), the same after the start (``atp_steady_mm``, from 20 % of the run on), the
+   mean frame error, the true (noise-free) largest error, and the **lag**:
    the time shift tau minimising the mean squared distance between the true frames at t and the
    circle at t - tau (grid search, 0.1 ms resolution, |tau| <= 100 ms).
 """
@@ -42,6 +43,9 @@ DT_S = 1e-3  # the simulator's control substep
 APPROACH_S = 1.0
 HOLD_S = 0.5
 SPEEDS = (1.0, 2.0, 4.0)
+#: ``atp_steady_mm`` leaves out the frames of the first 20 % of the run (72 degrees of the circle),
+#: where the start from rest to full speed excites the body (the largest errors sit there).
+STEADY_FRACTION = 0.2
 METHODS = ("none", "geometric", "best")
 
 
@@ -108,8 +112,10 @@ def track(method: str, seed: int, speed: float, scenario: str = "li2023",
     ref = circle_at(t_frame, speed)
     err = np.hypot(*(measured - ref).T)
     true_err = np.hypot(*(true - ref).T)
+    steady = t_frame >= STEADY_FRACTION * duration
     return {"method": method, "seed": seed, "speed": speed, "frames": int(len(t_frame)),
-            "atp_mm": float(err.max()), "mean_error_mm": float(err.mean()),
+            "atp_mm": float(err.max()), "atp_steady_mm": float(err[steady].max()),
+            "mean_error_mm": float(err.mean()),
             "true_max_error_mm": float(true_err.max()),
             "lag_ms": 1e3 * lag_s(t_frame, true, speed), "ok": bool(np.all(res.ok))}
 
@@ -129,21 +135,22 @@ def main(argv=None) -> None:
             for speed in args.speeds:
                 rows.append(track(method, seed, speed, args.scenario, commands))
                 r = rows[-1]
-                print(f"seed {seed} {method:9s} x{speed:g}: AT_p {r['atp_mm']:.3f} mm, mean "
+                print(f"seed {seed} {method:9s} x{speed:g}: AT_p {r['atp_mm']:.3f} mm, after the "
+                      f"start {r['atp_steady_mm']:.3f} mm, mean "
                       f"{r['mean_error_mm']:.3f} mm, lag {r['lag_ms']:.1f} ms", flush=True)
     if args.out:
         from experiments.cache import atomic_write
 
         atomic_write(args.out, json.dumps(rows, indent=1))
-    print("\n| method | speed | AT_p mm (median over seeds) | mean error mm | lag ms |")
-    print("|---|---|---|---|---|")
+    print("\n| method | speed | AT_p mm | AT_p after the start mm | mean error mm | lag ms |")
+    print("|---|---|---|---|---|---|")
     for method in args.methods:
         for speed in args.speeds:
             sel = [r for r in rows if r["method"] == method and r["speed"] == speed]
             med = {k: float(np.median([r[k] for r in sel]))
-                   for k in ("atp_mm", "mean_error_mm", "lag_ms")}
-            print(f"| {method} | {speed:g}x | {med['atp_mm']:.3f} | {med['mean_error_mm']:.3f} | "
-                  f"{med['lag_ms']:.1f} |")
+                   for k in ("atp_mm", "atp_steady_mm", "mean_error_mm", "lag_ms")}
+            print(f"| {method} | {speed:g}x | {med['atp_mm']:.3f} | {med['atp_steady_mm']:.3f} | "
+                  f"{med['mean_error_mm']:.3f} | {med['lag_ms']:.1f} |")
 
 
 if __name__ == "__main__":
