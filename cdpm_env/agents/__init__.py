@@ -1,7 +1,7 @@
 """Learning agents (Stable-Baselines3) trained on the compensation env.
 
 ``get(name)`` returns an :class:`~cdpm_env.agents.sb3.RLAgent` with the quick configuration of
-``name`` (``"ppo"``, ``"sac"``, ``"td3"``); its budget is env steps (``train(env,
+``name`` (``"ppo"``, ``"sac"``, ``"td3"``, and sb3-contrib's ``"tqc"``, ``"crossq"``); its budget is env steps (``train(env,
 total_timesteps, seed)``), each a rig measurement. Importing this package does not import torch.
 """
 

@@ -1,16 +1,25 @@
-"""Stable-Baselines3 agents (PPO, SAC, TD3) trained on the compensation env.
+"""Stable-Baselines3 agents (PPO, SAC, TD3) and sb3-contrib's (TQC, CrossQ) on the compensation env.
 
 An RL method does not minimise a batch objective: it learns a policy on the env, one rig (fixed by
 the env's ``rig_seed``), with a budget of **environment steps** (every step is one rig
-measurement). The trained deterministic policy then gives the correction for each target::
+measurement). To generalise rather than memorise, it trains on the random trajectory family
+(``trajectory="random"``: a new line, arc or spline per episode) and is scored on trajectories it
+never saw; the trained deterministic policy gives the correction for each target::
 
     from cdpm_env.envs import CompensationEnv
     from cdpm_env.agents.sb3 import DEFAULT_STEPS, QUICK_CONFIG, RLAgent
 
-    env = CompensationEnv(scenario="li2023", trajectory="line", rig_seed=0)
-    agent = RLAgent("ppo", **QUICK_CONFIG["ppo"])
+    env = CompensationEnv(scenario="li2023", trajectory="random", rig_seed=0)
+    agent = RLAgent("ppo", **QUICK_CONFIG["ppo"])       # 4 vector-env copies of env
     result = agent.train(env, total_timesteps=DEFAULT_STEPS["ppo"], seed=0)
+    env.set_trajectory("circle")                         # held out
     actions, infos = agent.corrections(env, seed=0)   # (n_targets, m) float32 in [-1, 1]
+
+Episode statistics come from SB3's ``Monitor`` (one per sub-env; the mean error per episode from
+the env's ``info["episode_mean_error_mm"]``). Vector envs: ``n_envs`` copies of the env (pickled,
+so the same rig and calibrated compensator layers) in a ``DummyVecEnv`` (``vec_env="dummy"``) or
+a ``SubprocVecEnv`` (``"subproc"``, spawned processes; bit-identical results). On the 2-core
+machine subprocesses do not pay (see docs/envs.md, Agents).
 
 The agents are not black-box optimisers and are not in ``optimizers``' registry; they have their
 own, :func:`cdpm_env.agents.get` (an :class:`RLAgent` with the quick configuration) and
@@ -18,8 +27,8 @@ own, :func:`cdpm_env.agents.get` (an :class:`RLAgent` with the quick configurati
 (here env steps) and a result with a best-so-far history. ``import cdpm_env.agents`` does not
 import stable_baselines3 or torch: they are imported when an agent is trained.
 
-Seeds. ``train(..., seed=s)`` passes ``s`` to SB3 (``seed=s``), which seeds the env's first
-``reset`` and the action space, and **seeds the global RNGs of ``random``, ``numpy.random`` and
+Seeds. ``train(..., seed=s)`` passes ``s`` to SB3 (``seed=s``), which seeds the envs' first
+``reset`` (sub-env i with ``s + i``) and the action space, and **seeds the global RNGs of ``random``, ``numpy.random`` and
 ``torch``** (``stable_baselines3.common.utils.set_random_seed``); SB3 then draws its exploration noise,
 minibatch order and network initialisation from those global streams. Training is therefore
 bit-identical for the same seed on the same machine and torch build, as long as nothing else in the
