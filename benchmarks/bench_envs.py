@@ -24,6 +24,7 @@ CASES = (
     ("cdpm_env/Compensation-v0", {"rig_seed": 0}),
     ("cdpm_env/Compensation-v0", {"rig_seed": 0, "trajectory": "random"}),
     ("cdpm_env/CompensationDynamic-v0", {"rig_seed": 0}),
+    ("cdpm_env/CompensationDynamic-v0", {"rig_seed": 0, "dynamic_mode": "run"}),
 )
 
 
