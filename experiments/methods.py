@@ -131,6 +131,7 @@ METHOD_HELP = method_help()
 
 DEFAULT_METHODS = (
     "none", "geometric", "issa", "ssa", "de", "cmaes", "random", "pso", "lsq", "ppo", "sac",
+    "geometric+ppo",
     *(f"geometric+idw{g}" for g in GRID_SIZES_MM), *(f"issa+idw{g}" for g in GRID_SIZES_MM),
     "best",
 )

@@ -276,3 +276,22 @@ def test_training_curve_plot(tmp_path):
     assert plot_training_curves([other], tmp_path / "n.png", scenario="li2023",
                                 trajectory="circle") is None
     assert not (tmp_path / "n.png").exists()
+
+
+def test_a_residual_agent_cell_trains_on_random_paths_and_is_scored_on_the_held_out_line():
+    from cdpm_env.compensation.layers import GeometricCompensation
+    from cdpm_env.task.targets import line_p2p3
+    from experiments.cells import CellSpec, build_env, run_cell
+    from experiments.methods import RESIDUAL_MAX_CORRECTION_MM, parse_method
+
+    spec = CellSpec(method="geometric+ppo", seed=0, trajectory="line", n_runs=2, rl_steps=64)
+    env, layered = build_env(spec)
+    assert isinstance(layered, GeometricCompensation)
+    assert env.trajectory == "random" and env.max_correction_mm == RESIDUAL_MAX_CORRECTION_MM
+    assert parse_method("geometric+ppo").agent == "ppo"
+    rec = run_cell(spec)
+    np.testing.assert_array_equal(rec["targets_mm"], line_p2p3())
+    # 50 identification points once, then 64 training steps on 4 copies of the calibrated env
+    assert rec["measurements"] == 50 + 64 and rec["evaluations"] == 64
+    # 16 steps per copy: no 50-step training episode finished yet
+    assert rec["training_episode_end_step"] == [] == rec["training_episode_mean_error_mm"]
