@@ -113,7 +113,7 @@ def track(method: str, seed: int, speed: float, scenario: str = "li2023",
     err = np.hypot(*(measured - ref).T)
     true_err = np.hypot(*(true - ref).T)
     steady = t_frame >= STEADY_FRACTION * duration
-    return {"method": method, "seed": seed, "speed": speed, "frames": int(len(t_frame)),
+    return {"method": method, "seed": seed, "speed": speed, "frames": len(t_frame),
             "atp_mm": float(err.max()), "atp_steady_mm": float(err[steady].max()),
             "mean_error_mm": float(err.mean()),
             "true_max_error_mm": float(true_err.max()),

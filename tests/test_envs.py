@@ -454,7 +454,7 @@ def test_both_checkers_pass_with_and_without_a_fixed_rig(env_id, rig_seed, traje
 def test_measurements_count_per_episode_and_the_rig_keeps_its_lifetime_count():
     env = CompensationEnv(rig_seed=0, trajectory=[[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
     for episode in range(3):
-        obs, info = env.reset(seed=episode)
+        _, info = env.reset(seed=episode)
         assert info == {"measurements": 0, "rig_measurements": 3 * episode}
         counts = [env.step(np.zeros(4, dtype=np.float32))[4]["measurements"] for _ in range(3)]
         assert counts == [1, 2, 3]
@@ -465,7 +465,7 @@ def constant_action_return(env, action):
     env.reset(seed=0)
     total, steps = 0.0, []
     for _ in range(len(env.targets_mm)):
-        obs, r, terminated, truncated, info = env.step(action)
+        _, r, terminated, _, info = env.step(action)
         total += r
         steps.append((r, info))
         if terminated:
@@ -496,7 +496,7 @@ def test_a_fault_ends_the_episode_and_step_raises_until_reset():
     the env accepted 49 more steps, each counted as a measurement."""
     env = CompensationEnv(rig_seed=0, max_correction_mm=2000.0)
     env.reset(seed=0)
-    obs, r, terminated, truncated, info = env.step(np.ones(4, dtype=np.float32))
+    _, r, terminated, truncated, info = env.step(np.ones(4, dtype=np.float32))
     assert terminated and not truncated and not info["ok"]
     assert info["fault"].startswith("target 1: the end-effector is outside the frame at")
     assert r == -DIAGONAL_MM * 50

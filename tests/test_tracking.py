@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from experiments import tracking
 from cdpm_env.task import targets
+from experiments import tracking
 
 
 @pytest.mark.parametrize("speed, delay_s", [(1.0, 0.0042), (4.0, -0.0013)])

@@ -64,7 +64,7 @@ def resolve_trajectory(trajectory: Any, static_seed: int = 0,
 def _positive_finite(name: str, value: Any) -> float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
                                                                      np.floating)):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")  # noqa: TRY004 (bad env input is a ValueError by contract, as the rig's)
     if not (np.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be finite and > 0, got {float(value)}")
     return float(value)
@@ -407,15 +407,17 @@ class CompensationEnv(gym.Env):
         """Run the command on the rig: (position, measured, tensions, slack, fault or "")."""
         if np.any(command <= 0):
             bad = (np.flatnonzero(command <= 0) + 1).tolist()
-            return (*self._last_state, f"target {k + 1}: the command would make the drive length "
-                    f"of cable(s) {bad} <= 0 ({command.round(3).tolist()} mm); not executed")
+            fault = (f"target {k + 1}: the command would make the drive length of cable(s) "
+                     f"{bad} <= 0 ({command.round(3).tolist()} mm); not executed")
+            return (*self._last_state, fault)
         try:
             res = self.rig.execute(command[None, :])
         except ValueError as exc:
             if "non-positive free length" not in str(exc):
                 raise
-            return (*self._last_state, f"target {k + 1}: the command would make a free cable "
-                    f"length <= 0 ({command.round(3).tolist()} mm); not executed")
+            fault = (f"target {k + 1}: the command would make a free cable length <= 0 "
+                     f"({command.round(3).tolist()} mm); not executed")
+            return (*self._last_state, fault)
         self._last_result = res
         self._episode_measurements += 1
         state = (res.position_mm[0], res.measured_mm[0], res.tensions_N[0], res.slack[0])
