@@ -3,8 +3,9 @@
 A cell of an agent method (``ppo``, ``geometric+ppo``, ...) records the mean measured error of
 every training episode (``training_episode_mean_error_mm``, on the random family of
 :mod:`cdpm_env.task.families`) and the env steps taken when it ended
-(``training_episode_end_step``). The figure draws, per method, the moving mean over
-``window`` episodes of each seed's curve against the training steps (log error axis).
+(``training_episode_end_step``). The figure draws, per method and seed, the mean error of the
+episodes that ended at the same step (the sub-envs of a vector env end theirs together), then
+its moving mean over ``window`` such points, against the training steps (log error axis).
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ def moving_mean(values: np.ndarray, window: int) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
+def per_step_mean(steps, values) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct ``steps`` (sorted) and the mean of ``values`` at each."""
+    x, inv = np.unique(np.asarray(steps), return_inverse=True)
+    w = np.asarray(values, dtype=np.float64)
+    return x, np.bincount(inv, weights=w) / np.bincount(inv)
+
+
 def plot_training_curves(records: Sequence[Mapping], path, *, scenario: str, trajectory: str,
                          window: int = 10) -> Path | None:
     """Write the training curves of the agent cells of (scenario, trajectory) to ``path`` (PNG);
@@ -49,8 +57,9 @@ def plot_training_curves(records: Sequence[Mapping], path, *, scenario: str, tra
     for m in methods:
         for j, r in enumerate(sorted((r for r in cells if r["method"] == m),
                                      key=lambda r: r.get("seed", 0))):
-            ax.plot(r[STEP_KEY], moving_mean(r[CURVE_KEY], window), color=colours[m], lw=1.0,
-                    alpha=0.8, label=m if j == 0 else None)
+            x, y = per_step_mean(r[STEP_KEY], r[CURVE_KEY])
+            ax.plot(x, moving_mean(y, window), color=colours[m], lw=1.0, alpha=0.8,
+                    label=m if j == 0 else None)
     ax.set_yscale("log")
     ax.set_xlabel("training env steps (rig measurements)")
     ax.set_ylabel(f"mean measured error per episode, mm (moving mean of {window})")

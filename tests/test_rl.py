@@ -263,9 +263,11 @@ def test_ppo_trained_on_random_paths_generalises_to_the_held_out_line():
 
 
 def test_training_curve_plot(tmp_path):
-    from experiments.agent_plots import moving_mean, plot_training_curves
+    from experiments.agent_plots import moving_mean, per_step_mean, plot_training_curves
 
     np.testing.assert_allclose(moving_mean([1.0, 3.0, 5.0, 7.0], 2), [1.0, 2.0, 4.0, 6.0])
+    x, y = per_step_mean([400, 200, 200], [2.0, 3.0, 2.5])
+    assert x.tolist() == [200, 400] and y.tolist() == [2.75, 2.0]
     rec = {"method": "geometric+ppo", "scenario": "li2023", "trajectory": "circle", "seed": 0,
            "training_episode_mean_error_mm": [3.0, 2.5, 2.0],
            "training_episode_end_step": [200, 200, 400]}
