@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 
 BENCHMARKS = ("bench_kinematics", "bench_statics", "bench_dynamics", "bench_sag",
-              "bench_optimizers", "bench_calibrate")
+              "bench_optimizers", "bench_calibrate", "bench_envs")
 
 
 def main() -> None:

@@ -9,6 +9,7 @@ budgets. (About 30 s, most of it the three SB3 agents' short training.)"""
 import numpy as np
 import pytest
 
+from cdpm_env.agents.sb3 import ALGOS as AGENT_ALGOS
 from cdpm_env.sim.rig import Rig
 from cdpm_env.sim.scenario import TruthAccessError, load_scenario, sealed
 from experiments.cells import CellSpec, build_env, evaluate
@@ -32,7 +33,10 @@ def test_the_sealed_truth_raises_outside_the_rig_and_not_inside():
 
 def _names():
     names = list(REGISTRY)
-    names += [f"geometric+{layer.prefix}40" for layer in LAYERS.values()]
+    # compensator layers on top of geometric (an agent layer reads what its base reads: the bare
+    # agents above cover it)
+    names += [f"geometric+{p}40" if p == "idw" else f"geometric+{p}" for p in LAYERS
+              if p not in AGENT_ALGOS]
     return names
 
 
@@ -43,17 +47,19 @@ def test_every_method_calibrates_without_reading_the_truth(name):
         [[-40.0, -30.0], [0.0, 10.0], [30.0, 40.0]]), budget=60, n_ident_points=12,
         best_points=10, n_runs=1)
     env, layered = build_env(spec)
-    policy = None
+    policy = training = None
     if method.kind == "agent":
         from cdpm_env.agents.sb3 import QUICK_CONFIG, RLAgent
 
         agent = RLAgent(method.base, **{**QUICK_CONFIG[method.base], "learning_starts": 8}
                         if method.base != "ppo" else {**QUICK_CONFIG["ppo"], "n_steps": 16,
                                                        "batch_size": 16})
-        agent.train(layered, total_timesteps=32, seed=0)
+        training = agent.train(layered, total_timesteps=32, seed=0)
         policy = agent
     layered.reset(seed=spec.seed)
     calibration_measurements = env.rig.measurements
+    if training is not None and training.n_envs > 1:  # trained on copies of the env's rig
+        calibration_measurements += training.steps
     measured, true, _ = evaluate(env, layered, 1, policy)
     assert np.all(np.isfinite(measured)) and np.all(np.isfinite(true))
     # the calibration measured the rig (every method but the reference costs measurements)

@@ -237,7 +237,7 @@ def test_chain_simulator_pickles_and_continues_bit_identically():
 def test_nested_fallback_finds_the_same_equilibria(monkeypatch):
     """Rows the monolithic Newton leaves unconverged go to the nested Newton; forcing every row
     there (one monolithic iteration) must give the same equilibria."""
-    import cdpm_env.model.statics_sag as statics_sag
+    from cdpm_env.model import statics_sag
 
     _, t, l0 = _large_problem(400, seed=3)
     args = (t.anchors_mm, l0, t.EA_N, t.weight_N)

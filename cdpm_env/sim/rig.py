@@ -183,11 +183,12 @@ class Rig:
         self.home_command_mm = self.mechanism.home_command_mm
         self.home_command_mm.setflags(write=False)
         #: the rig's clock, s: every executed command is a move of ``control_period_s`` (the
-        #: quasi-static fidelity) or the simulated time it took (dynamic); never reset
+        #: quasi-static fidelity) or the simulated time it took (dynamic); reset only by ``reset(rested=True)``
         self.clock_s = 0.0
         self._creep = np.zeros(self.m)
         if self._creep_law is not None or not self._law.is_plain:
             self._home_the_drives()
+        self._creep_at_homing = self._creep.copy()
         self.identity = _identity(self.scenario, truth_seed, fidelity, self.control_period_s,
                                   dynamic_mode)
         self._sim = None
@@ -238,12 +239,25 @@ class Rig:
         """The pulley friction state (delta and last command), carried across executes."""
         return self._play
 
+    @property
+    def velocity_mm_s(self) -> np.ndarray:
+        """The end-effector's velocity now, ``(2,)`` mm/s: the pymunk body's (dynamic fidelity),
+        zero for the static fidelities (their poses are equilibria)."""
+        return np.zeros(2) if self._sim is None else self._sim.velocity_mm_s
+
     @_in_simulation
-    def reset(self) -> None:
+    def reset(self, *, rested: bool = False) -> None:
         """Return the friction state to the home pose: delta = 0, last command = the home command.
 
-        The measurement count and the noise generator are not reset (measurements are a cost
-        that accumulates over a rig's life)."""
+        ``rested=True`` also lets the rig rest: the cables' creep returns to its state at homing
+        and the clock to 0 (a new session on the machine; without it creep carries over from run
+        to run, as it does on a real rig). The measurement count and the noise generator are not
+        reset (measurements are a cost that accumulates over a rig's life)."""
+        if rested:
+            self._creep = self._creep_at_homing.copy()
+            self.clock_s = 0.0
+            if self._sim is not None:
+                self._sim.reset(creep_mm=self._creep)
         self._play = PlayState.at(self.home_command_mm)
         if self._sim is not None:
             eq, _ = self._equilibrium(self.home_command_mm[None, :], np.zeros((1, self.m)))
