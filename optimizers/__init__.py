@@ -5,7 +5,8 @@
 See ``docs/optimizers.md``.
 
 Names: ``issa`` (Li et al. 2023, Eq. 23-24), ``ssa`` (Xue & Shen 2020), ``random``, ``de`` (scipy),
-``cmaes`` (pycma), ``pso`` (constricted PSO), ``lsq`` (scipy least_squares, residual problems only).
+``cmaes`` (pycma), ``pso`` (constricted PSO), ``lsq`` (scipy least_squares, residual problems only),
+``bo`` (BoTorch batch Bayesian optimisation, qLogNEI; small budgets).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from optimizers.base import (
     OptimizeResult,
     run_ask_tell,
 )
+from optimizers.bo import BayesianOptimization
 from optimizers.cmaes import CMAES
 from optimizers.de import DifferentialEvolution
 from optimizers.issa import ISSA
@@ -38,6 +40,7 @@ _REGISTRY: dict[str, Callable[[], object]] = {
     "cmaes": CMAES,
     "pso": PSO,
     "lsq": LeastSquares,
+    "bo": BayesianOptimization,
 }
 
 
@@ -64,6 +67,7 @@ def get(name: str):
 
 __all__ = [
     "CMAES",
+    "BayesianOptimization",
     "DEFAULT_BUDGET",
     "ISSA",
     "PSO",

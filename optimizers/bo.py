@@ -1,0 +1,134 @@
+"""Batch Bayesian optimisation with BoTorch: a GP surrogate and qLogNEI (CPU, float64).
+
+The method (Balandat et al., "BoTorch", NeurIPS 2020; Ament et al., "Unexpected improvements to
+expected improvement", NeurIPS 2023, for the log-EI family):
+
+- the search runs in the unit cube ``z in [0, 1]^d`` (``x = low + z (high - low)``);
+- an initial scrambled Sobol design of ``n_init`` points (default ``max(4, 2 d)``, at most half
+  the budget) from :class:`scipy.stats.qmc.Sobol` seeded by the run's Generator;
+- then batches of ``batch_size`` points (default 4): a :class:`botorch.models.SingleTaskGP`
+  (Matern-5/2 ARD, inferred homoscedastic noise, outcome standardised) fitted by
+  :func:`botorch.fit.fit_gpytorch_mll` on ``-f`` (BoTorch maximises), and the batch that maximises
+  :class:`botorch.acquisition.logei.qLogNoisyExpectedImprovement` (noisy observations, so the
+  incumbent is the GP's, not the best noisy value) through :func:`botorch.optim.optimize_acqf`.
+
+Every random draw is seeded from the run's Generator: the Sobol design, the QMC sampler of the
+acquisition, the restarts of ``optimize_acqf`` (its ``seed`` option) and, for the GP fit, torch's
+global generator inside :func:`torch.random.fork_rng` (restored afterwards), so a run changes no
+global state and the same seed gives the same points.
+
+``recommend()`` of the state is the evaluated point with the best posterior mean: with noisy
+observations the best *measured* value is biased low (the winner's curse), the GP mean is not.
+The cost is cubic in the number of evaluations: meant for budgets of tens to a few hundred.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import qmc
+
+from optimizers.base import AskTell, AskTellOptimizer
+
+
+class BOState(AskTell):
+    def __init__(self, bounds, rng, budget, *, batch_size=4, n_init=None, num_restarts=8,
+                 raw_samples=256, mc_samples=128):
+        import torch
+
+        if batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {batch_size}")
+        self.torch = torch
+        self.low, self.high = bounds[:, 0], bounds[:, 1]
+        self.d = bounds.shape[0]
+        self.rng = rng
+        self.q = int(batch_size)
+        self.remaining = int(budget)
+        n0 = max(4, 2 * self.d) if n_init is None else int(n_init)
+        if n0 < 1:
+            raise ValueError(f"n_init: must be >= 1, got {n_init}")
+        self.n_init = max(1, min(n0, self.remaining // 2 or 1))
+        self.num_restarts, self.raw_samples = int(num_restarts), int(raw_samples)
+        self.mc_samples = int(mc_samples)
+        self.Z = np.empty((0, self.d))
+        self.y = np.empty(0)  # -f, BoTorch maximises
+        self.model = None
+
+    def _seed(self) -> int:
+        return int(self.rng.integers(1, 2**31 - 1))
+
+    def _to_x(self, Z):
+        return self.low + Z * (self.high - self.low)
+
+    def _fit(self):
+        torch = self.torch
+        from botorch.fit import fit_gpytorch_mll
+        from botorch.models import SingleTaskGP
+        from botorch.models.transforms import Standardize
+        from gpytorch.mlls import ExactMarginalLogLikelihood
+
+        Zt = torch.as_tensor(self.Z, dtype=torch.float64)
+        yt = torch.as_tensor(self.y[:, None], dtype=torch.float64)
+        model = SingleTaskGP(Zt, yt, outcome_transform=Standardize(m=1))
+        with torch.random.fork_rng():
+            torch.manual_seed(self._seed())
+            fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+        self.model = model
+        return model, Zt
+
+    def ask(self):
+        if self.Z.shape[0] == 0:
+            k = min(self.n_init, self.remaining)
+            Z = qmc.Sobol(self.d, scramble=True, seed=self._seed()).random(k)
+            return self._to_x(Z)
+        torch = self.torch
+        from botorch.acquisition.logei import qLogNoisyExpectedImprovement
+        from botorch.optim import optimize_acqf
+        from botorch.sampling import SobolQMCNormalSampler
+
+        model, Zt = self._fit()
+        k = min(self.q, self.remaining)
+        sampler = SobolQMCNormalSampler(sample_shape=torch.Size([self.mc_samples]),
+                                        seed=self._seed())
+        acq = qLogNoisyExpectedImprovement(model, Zt, sampler=sampler, cache_root=False)
+        box = torch.stack([torch.zeros(self.d), torch.ones(self.d)]).to(torch.float64)
+        with torch.random.fork_rng():
+            torch.manual_seed(self._seed())
+            cand, _ = optimize_acqf(acq, box, q=k, num_restarts=self.num_restarts,
+                                    raw_samples=self.raw_samples,
+                                    options={"seed": self._seed(), "maxiter": 100})
+        Z = np.clip(cand.detach().numpy().astype(np.float64), 0.0, 1.0)
+        return self._to_x(Z)
+
+    def tell(self, X, f):
+        Z = (np.asarray(X, dtype=np.float64) - self.low) / (self.high - self.low)
+        self.Z = np.vstack([self.Z, Z])
+        self.y = np.concatenate([self.y, -np.asarray(f, dtype=np.float64)])
+        self.remaining -= X.shape[0]
+        self.nit += 1
+
+    def stop(self):
+        return self.remaining <= 0
+
+    def recommend(self) -> np.ndarray:
+        """The evaluated point with the best GP posterior mean (refits on all data told)."""
+        if self.Z.shape[0] == 0:
+            raise RuntimeError("bo: nothing evaluated yet")
+        if self.Z.shape[0] < 3:
+            return self._to_x(self.Z[int(np.argmax(self.y))])
+        model, Zt = self._fit()
+        with self.torch.no_grad():
+            mean = model.posterior(Zt).mean.numpy()[:, 0]
+        return self._to_x(self.Z[int(np.argmax(mean))])
+
+
+class BayesianOptimization(AskTellOptimizer):
+    """Batch BO (BoTorch, qLogNEI). Options: ``batch_size=4``, ``n_init=None`` (``max(4, 2 d)``),
+    ``num_restarts=8``, ``raw_samples=256``, ``mc_samples=128``."""
+
+    name = "bo"
+
+    def default_budget(self, d, options):
+        return 20 * d
+
+    def make_state(self, bounds, budget, rng, **options):
+        return BOState(bounds, rng, budget, **options)
