@@ -24,10 +24,22 @@ The cost is cubic in the number of evaluations: meant for budgets of tens to a f
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
+
 import numpy as np
 from scipy.stats import qmc
 
-from optimizers.base import AskTell, AskTellOptimizer
+from optimizers.base import AskTell, AskTellOptimizer, run_ask_tell
+
+
+def _quiet():
+    """Silence botorch's and linear_operator's notices of jitter added and restarts retried
+    (they are the handling, not a failure)."""
+    from botorch.exceptions.warnings import BotorchWarning
+
+    warnings.simplefilter("ignore", RuntimeWarning)
+    warnings.simplefilter("ignore", BotorchWarning)
 
 
 class BOState(AskTell):
@@ -69,7 +81,8 @@ class BOState(AskTell):
         Zt = torch.as_tensor(self.Z, dtype=torch.float64)
         yt = torch.as_tensor(self.y[:, None], dtype=torch.float64)
         model = SingleTaskGP(Zt, yt, outcome_transform=Standardize(m=1))
-        with torch.random.fork_rng():
+        with torch.random.fork_rng(), warnings.catch_warnings():
+            _quiet()
             torch.manual_seed(self._seed())
             fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
         self.model = model
@@ -91,7 +104,8 @@ class BOState(AskTell):
                                         seed=self._seed())
         acq = qLogNoisyExpectedImprovement(model, Zt, sampler=sampler, cache_root=False)
         box = torch.stack([torch.zeros(self.d), torch.ones(self.d)]).to(torch.float64)
-        with torch.random.fork_rng():
+        with torch.random.fork_rng(), warnings.catch_warnings():
+            _quiet()
             torch.manual_seed(self._seed())
             cand, _ = optimize_acqf(acq, box, q=k, num_restarts=self.num_restarts,
                                     raw_samples=self.raw_samples,
@@ -109,23 +123,48 @@ class BOState(AskTell):
     def stop(self):
         return self.remaining <= 0
 
-    def recommend(self) -> np.ndarray:
-        """The evaluated point with the best GP posterior mean (refits on all data told)."""
+    def recommend(self) -> tuple[np.ndarray, float]:
+        """The evaluated point with the best GP posterior mean (refit on all the data told) and
+        its observed value."""
         if self.Z.shape[0] == 0:
             raise RuntimeError("bo: nothing evaluated yet")
         if self.Z.shape[0] < 3:
-            return self._to_x(self.Z[int(np.argmax(self.y))])
-        model, Zt = self._fit()
-        with self.torch.no_grad():
-            mean = model.posterior(Zt).mean.numpy()[:, 0]
-        return self._to_x(self.Z[int(np.argmax(mean))])
+            j = int(np.argmax(self.y))
+        else:
+            model, Zt = self._fit()
+            with self.torch.no_grad():
+                j = int(np.argmax(model.posterior(Zt).mean.numpy()[:, 0]))
+        return self._to_x(self.Z[j]), float(-self.y[j])
 
 
 class BayesianOptimization(AskTellOptimizer):
     """Batch BO (BoTorch, qLogNEI). Options: ``batch_size=4``, ``n_init=None`` (``max(4, 2 d)``),
-    ``num_restarts=8``, ``raw_samples=256``, ``mc_samples=128``."""
+    ``num_restarts=8``, ``raw_samples=256``, ``mc_samples=128``, ``recommend="posterior"``.
+
+    With ``recommend="posterior"`` the result's ``x`` and ``fun`` are the evaluated point with the
+    best posterior mean and its observed value (:meth:`BOState.recommend`), not the best observed
+    value; ``"best"`` gives the best observed, as the other optimisers do. ``history`` is the
+    best-so-far of the observed values either way."""
 
     name = "bo"
+
+    def minimize(self, fun, bounds, budget=None, seed=0, **options):
+        self._recommended = None
+        res = super().minimize(fun, bounds, budget, seed, **options)
+        if self._recommended is None:
+            return res
+        x, f = self._recommended
+        x.setflags(write=False)
+        return dataclasses.replace(res, x=x, fun=f)
+
+    def _run(self, objective, bounds, rng, *, recommend="posterior", **options):
+        if recommend not in ("posterior", "best"):
+            raise ValueError(f"recommend: 'posterior' or 'best', got {recommend!r}")
+        state = self.make_state(bounds, objective.budget, rng, **options)
+        nit, message = run_ask_tell(state, objective)
+        if recommend == "posterior" and state.Z.shape[0] > 0:
+            self._recommended = state.recommend()
+        return nit, message
 
     def default_budget(self, d, options):
         return 20 * d

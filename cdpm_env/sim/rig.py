@@ -213,12 +213,19 @@ class Rig:
     def _inside(self, P: np.ndarray) -> np.ndarray:
         return np.all(P @ self._hull[:, :2].T + self._hull[:, 2] <= 0.0, axis=1)
 
-    def execute(self, commands_mm: Any, *, measure: bool = True) -> RigResult:
+    def execute(self, commands_mm: Any, *, measure: Any = True) -> RigResult:
         """Execute drive-length commands ``(n, m)`` in order and (by default) measure each pose.
 
-        Every row counts as one measurement when ``measure`` is True."""
+        ``measure``: True (every row), False (none), or an ``(n,)`` bool mask of the rows to
+        measure (the others are moves only, e.g. approaching a pose from a given side). Every
+        measured row counts as one measurement; unmeasured rows have NaN ``measured_mm``."""
         c = self._validate(commands_mm)
         n = c.shape[0]
+        mask = np.asarray(measure)
+        if mask.dtype != np.bool_ or mask.shape not in ((), (n,)):
+            raise ValueError(f"measure must be a bool or a bool mask of shape ({n},), got "
+                             f"{mask.dtype} of shape {mask.shape}")
+        mask = np.broadcast_to(mask, (n,))
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
@@ -247,12 +254,14 @@ class Rig:
         if self.on_fault == "raise" and not ok.all():
             raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
         self._play = new_state
-        if measure:
-            z = self._noise_rng.standard_normal((n, 2))
-            measured = P + self.truth.noise_sigma_mm * z
-            self.measurements += n
-        else:
-            measured = np.full((n, 2), np.nan)
+        measured = np.full((n, 2), np.nan)
+        k = int(mask.sum())
+        if k == n:  # the whole batch: the noise stream as before masks existed
+            measured = P + self.truth.noise_sigma_mm * self._noise_rng.standard_normal((n, 2))
+        elif k:
+            z = self._noise_rng.standard_normal((k, 2))
+            measured[mask] = P[mask] + self.truth.noise_sigma_mm * z
+        self.measurements += k
         return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages))
 
     def _kinematic(self, c: np.ndarray):

@@ -1,0 +1,160 @@
+"""Tuning directly on the rig: every objective evaluation is a measurement of the machine.
+
+:class:`DirectTuning` is a compensator layer that identifies no model. For each target of the
+trajectory, in path order, a black-box optimiser of :mod:`optimizers` searches the command that
+puts the *measured* end-effector on the target, with a budget counted in rig measurements
+(``measurements_per_point``, default 20: 1000 for the 50 points of P2P3).
+
+- What is searched: a 2-D offset u of the commanded position, the command being the layer
+  below's command for ``target + u`` (nominal inverse kinematics at the bottom of the chain). That
+  is a cable-length correction dl'' = l(target + u) - l(target) restricted to consistent lengths:
+  on the redundant 4-cable rig the other two directions of dl'' only stretch the cables against
+  each other (``CorrectionProblem``), which a position measurement does not see.
+- The box: +-``first_box_mm`` around u = 0 for the first target, then +-``box_mm`` around the
+  previous target's result (the error changes slowly along a path). The optimiser works in
+  y = u - centre.
+- The objective: ``||measured - target||`` (mm) of one measurement: sensor noise, friction
+  hysteresis and everything else the rig has are in it.
+- The approach: the final run executes the targets in order from the home pose, so the friction
+  state at target k depends on where the end-effector came from. Each candidate is therefore
+  executed after the last ``approach`` (default 2) commands of the final run before it (the home
+  command, then the tuned commands of the previous targets), unmeasured, then measured: one rig call per batch
+  (:meth:`cdpm_env.sim.rig.Rig.execute` with a measure mask), so that a population or a BO batch
+  costs one round trip.
+- The result per target: the optimiser's ``x`` (the best measured point; BO: best posterior mean).
+
+``optimizer_options`` go to ``minimize``; :func:`small_budget_options` sizes the populations for
+budgets of tens of measurements. Every result is kept: ``optimization_results`` (one
+:class:`optimizers.OptimizeResult` per target) and ``traces`` (per target: measured and true error
+of every evaluation, for the report's ECDFs; the true error is the rig's ``position_mm``, which
+the layer never reads for its decisions).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from cdpm_env.compensation.layers import CommandLayer
+
+#: Rig measurements per target of the direct methods (CLI: ``--direct-budget``).
+DEFAULT_MEASUREMENTS_PER_POINT = 20
+
+
+def small_budget_options(optimizer: str, budget: int, d: int = 2) -> dict:
+    """Population sizes of each optimiser for a budget of ``budget`` evaluations in ``d``-D.
+
+    The library defaults (population 30 for SSA, 15 d for DE, 40 particles) exceed a budget of 20
+    before the first update; here every population method gets about a fifth of its budget per
+    generation (at least 4), CMA-ES keeps pycma's 4 + 3 ln d and gets its noise handling, random
+    search draws everything at once, BO proposes batches of 4 after a Sobol design of max(4, 2d).
+    """
+    pop = max(4, int(budget) // 5)
+    if optimizer in ("issa", "ssa"):
+        return {"pop_size": pop}
+    if optimizer == "de":
+        return {"popsize": max(1, pop // d)}
+    if optimizer == "pso":
+        return {"swarm_size": pop}
+    if optimizer == "cmaes":
+        return {"noise_handling": True}
+    if optimizer == "random":
+        return {"batch_size": int(budget)}
+    if optimizer == "bo":
+        return {"batch_size": 4, "num_restarts": 4, "raw_samples": 128, "mc_samples": 64}
+    return {}
+
+
+class DirectTuning(CommandLayer):
+    """Per-target command offsets tuned on the rig by ``optimizer`` (see the module docstring)."""
+
+    def __init__(
+        self,
+        env: gym.Env,
+        optimizer: str = "cmaes",
+        measurements_per_point: int = DEFAULT_MEASUREMENTS_PER_POINT,
+        seed: int = 0,
+        box_mm: float = 3.0,
+        first_box_mm: float = 12.0,
+        approach: int = 2,
+        optimizer_options: dict | None = None,
+    ) -> None:
+        super().__init__(env)
+        import optimizers
+
+        if optimizer not in optimizers.available():
+            raise ValueError(f"optimizer: unknown {optimizer!r}; available: "
+                             f"{', '.join(optimizers.available())}")
+        if int(measurements_per_point) < 1:
+            raise ValueError(f"measurements_per_point must be >= 1, got {measurements_per_point}")
+        if not (box_mm > 0 and first_box_mm > 0):
+            raise ValueError(f"box_mm and first_box_mm must be > 0, got {box_mm}, {first_box_mm}")
+        if int(approach) < 1:
+            raise ValueError(f"approach must be >= 1 previous target, got {approach}")
+        self.optimizer = optimizer
+        self.budget = int(measurements_per_point)
+        self.seed = seed
+        self.box_mm = float(box_mm)
+        self.first_box_mm = float(first_box_mm)
+        self.approach = int(approach)
+        opts = small_budget_options(optimizer, self.budget)
+        opts.update(optimizer_options or {})
+        self.optimizer_options = opts
+        self.offsets_mm: np.ndarray | None = None
+        self.optimization_results: list = []
+        self.traces: list[dict] = []
+        self._targets: np.ndarray | None = None
+        self._commands: np.ndarray | None = None
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        if self._commands is None:
+            raise RuntimeError("DirectTuning: call reset() first (it tunes on the rig)")
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        if pts.shape != self._targets.shape or not np.array_equal(pts, self._targets):
+            raise ValueError(f"DirectTuning: tuned for the env's {len(self._targets)} targets; "
+                             f"command_for got other points, shape {pts.shape}")
+        return self._commands.copy()
+
+    def _measure(self, rig, target, centre, prefix):
+        """The batched objective of one target: ``Y (q, 2) -> (q,)`` measured errors (mm)."""
+        trace = {"measured_mm": [], "true_mm": []}
+
+        def objective(Y):
+            C = self.inner_command_for(target + centre + Y)
+            q, p = C.shape[0], prefix.shape[0]
+            seq = np.concatenate([np.broadcast_to(prefix, (q, p, C.shape[1])), C[:, None, :]],
+                                 axis=1).reshape(q * (p + 1), C.shape[1])
+            mask = np.zeros(q * (p + 1), dtype=bool)
+            mask[p::p + 1] = True
+            res = rig.execute(seq, measure=mask)
+            err = np.linalg.norm(res.measured_mm[mask] - target, axis=1)
+            trace["measured_mm"].append(err)
+            trace["true_mm"].append(np.linalg.norm(res.position_mm[mask] - target, axis=1))
+            return err
+
+        return objective, trace
+
+    def calibrate(self, rig) -> None:
+        import optimizers
+
+        targets = self.env.unwrapped.targets_mm
+        n = targets.shape[0]
+        opt = optimizers.get(self.optimizer)
+        seeds = np.random.default_rng(self.seed).integers(2**63 - 1, size=n)
+        offsets = np.zeros((n, 2))
+        commands = np.empty((n, self.env.unwrapped.mechanism.m))
+        self.optimization_results, self.traces = [], []
+        for k in range(n):
+            centre = offsets[k - 1] if k else np.zeros(2)
+            half = self.first_box_mm if k == 0 else self.box_mm
+            prefix = np.vstack([rig.home_command_mm[None, :], commands[:k]])[-self.approach:]
+            objective, trace = self._measure(rig, targets[k], centre, prefix)
+            res = opt.minimize(objective, np.tile([-half, half], (2, 1)), self.budget,
+                               int(seeds[k]), **self.optimizer_options)
+            offsets[k] = centre + res.x
+            commands[k] = self.inner_command_for(targets[k] + offsets[k])[0]
+            self.optimization_results.append(res)
+            self.traces.append({key: np.concatenate(v)[: res.nfev] for key, v in trace.items()})
+        self.offsets_mm = offsets
+        self._targets = targets.copy()
+        self._commands = commands
