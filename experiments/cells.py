@@ -23,6 +23,7 @@ from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task import metrics
 from experiments.cache import source_hash
 from experiments.methods import (
+    DIRECT_BUDGET,
     PAPER_BUDGET,
     PER_POINT_BUDGET,
     QUICK_PER_POINT_BUDGET,
@@ -38,7 +39,8 @@ class CellSpec:
     scenario: str = "li2023"
     seed: int = 0
     trajectory: str = "line"
-    budget: int = PER_POINT_BUDGET  # objective evaluations per target (optimiser methods)
+    budget: int = PER_POINT_BUDGET  # objective evaluations per target (optimiser methods;
+    # direct-* methods: rig measurements per target)
     rl_steps: int = 0  # environment steps for RL methods (0: the method's quick default)
     n_runs: int = 10  # repeated evaluation runs (ISO 9283)
     n_ident_points: int = 50  # static points measured for the geometric identification
@@ -85,6 +87,11 @@ def build_env(spec: CellSpec):
             shift_fraction=spec.shift_fraction,
             identify_kwargs={} if spec.rcond is None else {"rcond": spec.rcond},
         )
+    elif method.kind == "direct":
+        from cdpm_env.compensation.direct import DirectTuning
+
+        layered = DirectTuning(env, optimizer=method.base.removeprefix("direct-"),
+                               measurements_per_point=spec.budget, seed=spec.seed)
     elif method.base == "best":
         from cdpm_env.compensation.elastostatic_layer import ElastostaticCompensation
 
@@ -192,7 +199,29 @@ def run_cell(spec: CellSpec) -> dict:
     history = _first_layer_history(layered)
     if history is not None:
         record["history"] = history
+    trace = _direct_traces(layered)
+    if trace is not None:
+        record["direct_trace"] = trace
     return record
+
+
+def _direct_traces(layered) -> dict | None:
+    """A direct method's per-target traces: measured and true error (mm) of every measurement,
+    ``(n_targets, budget)`` lists (shorter rows padded with NaN)."""
+    e = layered
+    while hasattr(e, "env"):
+        traces = getattr(e, "traces", None)
+        if traces and "true_mm" in traces[0]:
+            n = max(len(t["true_mm"]) for t in traces)
+            out = {}
+            for key in ("measured_mm", "true_mm"):
+                a = np.full((len(traces), n), np.nan)
+                for i, t in enumerate(traces):
+                    a[i, : len(t[key])] = t[key]
+                out[key] = a.tolist()
+            return out
+        e = e.env
+    return None
 
 
 def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
@@ -220,19 +249,23 @@ def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
     return cells
 
 
-def build_cells(methods, scenarios, seeds, trajectories, quick: bool) -> list[CellSpec]:
+def build_cells(methods, scenarios, seeds, trajectories, quick: bool,
+                direct_budget: int = DIRECT_BUDGET) -> list[CellSpec]:
     """The cells of a comparison: methods x scenarios x seeds x trajectories, then the paper's.
 
     Quick: 1000 evaluations per target and 5 evaluation runs; full: 3000 and 10 (ISO 9283).
-    Learning agents run on the first (main) trajectory only.
+    ``direct-*`` methods get ``direct_budget`` rig measurements per target. Learning agents and
+    direct methods run on the first (main) trajectory only.
     """
     budget = QUICK_PER_POINT_BUDGET if quick else PER_POINT_BUDGET
     n_runs = 5 if quick else 10
     main = [
-        CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, budget=budget, n_runs=n_runs)
+        CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, n_runs=n_runs,
+                 budget=int(direct_budget) if parse_method(m).kind == "direct" else budget)
         for sc in scenarios for m in methods for s in seeds for t in trajectories
-        # a learning agent trains per trajectory (tens of seconds): only on the main one
-        if t == trajectories[0] or parse_method(m).kind != "agent"
+        # a learning agent trains per trajectory (tens of seconds), a direct method measures
+        # the rig per target: only on the main one
+        if t == trajectories[0] or parse_method(m).kind not in ("agent", "direct")
     ]
     extra = [c for c in paper_cells(scenarios[0], [int(s) for s in seeds], quick) if c not in main]
     return main + extra

@@ -86,14 +86,15 @@ def run_task(spec: Any) -> dict:
 
 
 def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int],
-                trajectories: Sequence[str], quick: bool) -> list:
+                trajectories: Sequence[str], quick: bool,
+                direct_budget: int = _methods.DIRECT_BUDGET) -> list:
     """The cell specs (:func:`experiments.cells.build_cells`, which knows the quick configuration
     of each method), ordered scenario > method > seed > trajectory, then the paper's cells."""
     from experiments import cells  # imports cdpm_env: only when cells are built, not for --help
 
     return list(cells.build_cells(methods=list(methods), scenarios=list(scenarios),
                                   seeds=list(seeds), trajectories=list(trajectories),
-                                  quick=quick))
+                                  quick=quick, direct_budget=direct_budget))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -168,6 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "--quick: QUICK_METHODS)")
     ap.add_argument("--trajectories", metavar="A,B", action="append",
                     help="trajectories of each cell (default: the configured ones)")
+    ap.add_argument("--direct-budget", type=int, default=_methods.DIRECT_BUDGET, metavar="N",
+                    help=f"rig measurements per target of the direct-* methods (e.g. "
+                         f"{', '.join(map(str, _methods.DIRECT_BUDGETS))}; default "
+                         f"{_methods.DIRECT_BUDGET})")
     ap.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                     help=f"output directory (default {DEFAULT_OUT}/)")
     ap.add_argument("--executor", default="process", metavar="KIND",
@@ -207,6 +212,7 @@ def resolve_config(args: argparse.Namespace) -> dict:
         trajectories = list(_methods.QUICK_TRAJECTORIES if quick else _methods.TRAJECTORIES)
     return {"quick": quick, "methods": methods, "scenarios": list(dict.fromkeys(scenarios)),
             "seeds": seeds, "trajectories": list(dict.fromkeys(trajectories)),
+            "direct_budget": int(args.direct_budget),
             "executor": args.executor, "workers": args.workers,
             "benchmark": not args.no_benchmark}
 
@@ -222,7 +228,8 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
     specs = build_cells(config["methods"], config["scenarios"], config["seeds"],
-                        config["trajectories"], config["quick"])
+                        config["trajectories"], config["quick"],
+                        config.get("direct_budget", _methods.DIRECT_BUDGET))
     tasks = this.benchmark_tasks(config["quick"]) if config.get("benchmark", True) else []
     cache = CellCache(cache_dir or out_dir / ".cache") if use_cache else None
     n_todo = len(specs) + len(tasks)
@@ -261,6 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         ap.error("--workers: expected >= 1")
+    if args.direct_budget < 1:
+        ap.error("--direct-budget: expected >= 1 measurement per target")
     try:
         config = resolve_config(args)
     except ValueError as exc:

@@ -11,6 +11,9 @@ Kinds of base method:
 - ``identification``: a compensator that identifies a model from rig measurements and inverts it;
 - ``optimiser``: identification as ``geometric``, then a per-point correction found by a black-box
   optimiser of :mod:`optimizers` (budget: objective evaluations per target);
+- ``direct``: ``direct-<optimizer>``, no model: per-target commands tuned on the rig itself by an
+  optimiser of :mod:`optimizers`, every evaluation a rig measurement
+  (:class:`cdpm_env.compensation.direct.DirectTuning`; budget: measurements per target);
 - ``agent``: a Stable-Baselines3 agent of :mod:`cdpm_env.agents` trained on the rig (budget: env
   steps, each a rig measurement).
 """
@@ -22,6 +25,7 @@ from dataclasses import dataclass
 
 import optimizers
 from cdpm_env.agents.sb3 import DEFAULT_STEPS as AGENT_STEPS
+from cdpm_env.compensation.direct import DEFAULT_MEASUREMENTS_PER_POINT
 from cdpm_env.compensation.layers import DEFAULT_PER_POINT_BUDGET
 
 #: Objective evaluations per target of the per-point problems (full and ``--quick`` runs).
@@ -29,6 +33,12 @@ PER_POINT_BUDGET = DEFAULT_PER_POINT_BUDGET
 QUICK_PER_POINT_BUDGET = 1000
 #: ISSA's settings in the paper (Section 3.2.2): population 30, 500 iterations.
 PAPER_BUDGET = optimizers.DEFAULT_BUDGET
+#: Rig measurements per target of the ``direct-*`` methods (CLI ``--direct-budget``: 10, 20, 50).
+DIRECT_BUDGET = DEFAULT_MEASUREMENTS_PER_POINT
+DIRECT_BUDGETS = (10, 20, 50)
+#: The optimisers tuned directly on the rig (``direct-<name>``); lsq needs residuals, the rig
+#: gives a measured position only.
+DIRECT_OPTIMIZERS = ("issa", "ssa", "cmaes", "de", "pso", "random", "bo")
 
 
 @dataclass(frozen=True)
@@ -53,6 +63,15 @@ class Layer:
 
 def _optimiser(name: str, text: str) -> BaseMethod:
     return BaseMethod(name, "optimiser", text, PER_POINT_BUDGET, "objective evaluations per target")
+
+
+def _direct(name: str) -> BaseMethod:
+    extra = {"cmaes": " with pycma's noise handling (UH-CMA-ES)",
+             "bo": " (BoTorch batch Bayesian optimisation, qLogNEI, CPU)"}.get(name, "")
+    return BaseMethod(f"direct-{name}", "direct", f"no model: each target's command offset tuned "
+                      f"on the rig by '{name}'{extra}, in path order, each candidate approached "
+                      f"from the previous targets as in the final run; every evaluation is a "
+                      f"measurement", DIRECT_BUDGET, "rig measurements per target")
 
 
 def _agent(name: str, text: str) -> BaseMethod:
@@ -80,6 +99,7 @@ _BASES = (
     BaseMethod("best", "identification", "the project's strongest pipeline: elastostatic "
                "identification (stretch, gravity, pretension, friction direction) from planned "
                "measurements, direction-aware compensation", 40, "planned poses"),
+    *(_direct(name) for name in DIRECT_OPTIMIZERS),
 )
 REGISTRY: dict[str, BaseMethod] = {m.name: m for m in _BASES}
 LAYERS: dict[str, Layer] = {
@@ -87,10 +107,14 @@ LAYERS: dict[str, Layer] = {
                  "as in Section 4.4); the grid vertices are measured with the commands below it",
                  "grid size G in mm"),
 }
-assert {m.name for m in _BASES if m.kind == "optimiser"} == set(optimizers.available())
+# every optimiser is a method; bo only as direct-bo (a GP on 3000 model evaluations per target
+# would cost minutes per target for a problem the others solve exactly)
+assert {m.name for m in _BASES if m.kind == "optimiser"} == set(optimizers.available()) - {"bo"}
+assert set(DIRECT_OPTIMIZERS) <= set(optimizers.available())
 
 OPTIMISER_METHODS = tuple(m.name for m in _BASES if m.kind == "optimiser")
 RL_METHODS = tuple(m.name for m in _BASES if m.kind == "agent")
+DIRECT_METHODS = tuple(m.name for m in _BASES if m.kind == "direct")
 BASE_METHODS = tuple(REGISTRY)
 GRID_SIZES_MM = (40, 20, 10)
 
@@ -109,10 +133,10 @@ METHOD_HELP = method_help()
 DEFAULT_METHODS = (
     "none", "geometric", "issa", "ssa", "de", "cmaes", "random", "pso", "lsq", "ppo", "sac",
     *(f"geometric+idw{g}" for g in GRID_SIZES_MM), *(f"issa+idw{g}" for g in GRID_SIZES_MM),
-    "best",
+    "best", *DIRECT_METHODS,
 )
 QUICK_METHODS = ("none", "geometric", "issa", "ssa", *(f"issa+idw{g}" for g in GRID_SIZES_MM),
-                 "best")
+                 "best", "direct-issa", "direct-ssa", "direct-cmaes")
 DEFAULT_SEEDS = tuple(range(10))
 DEFAULT_SCENARIO = "li2023"
 TRAJECTORIES = ("line", "circle")

@@ -199,37 +199,6 @@ def benchmark_summary(bench: Mapping) -> dict:
     return dict(bench)
 
 
-def benchmark_md(bench: Mapping) -> str:
-    """Per optimiser x problem: median [IQR] error centred and shifted, and the centre-bias ratio."""
-    s = benchmark_summary(bench)
-    cells = s.get("cells", {})
-    bias = s.get("centre_bias", {})
-    rows = []
-    for opt, probs in cells.items():
-        groups: dict[str, dict] = {}
-        for pname, st in probs.items():
-            shifted = pname.endswith("-shifted")
-            g = pname[: -len("-shifted")] if shifted else pname
-            groups.setdefault(g, {})["shifted" if shifted else "centred"] = st
-        pairs = bias.get(opt, {}).get("pairs", {})
-        for g, d in groups.items():
-            c, sh = d.get("centred"), d.get("shifted")
-            rows.append([
-                f"`{opt}`", g,
-                f"{_fmt(c['median'])} [{_fmt(c.get('iqr'))}]" if c else "-",
-                f"{_fmt(sh['median'])} [{_fmt(sh.get('iqr'))}]" if sh else "-",
-                _fmt(pairs.get(g)),
-            ])
-    text = md_table(["optimiser", "problem", "centred: median [IQR]", "shifted: median [IQR]",
-                     "centre-bias ratio"], rows)
-    overall = [[f"`{o}`", _fmt(b.get("ratio"))] for o, b in bias.items()]
-    if overall:
-        text += "\nCentre-bias ratio over all problems (median shifted error / median centred " \
-                "error; >> 1 flags a pull towards the origin):\n\n"
-        text += md_table(["optimiser", "ratio"], overall)
-    return text
-
-
 # ------------------------------------------------------------------------------------ plots
 
 
@@ -452,7 +421,7 @@ def _paper_section(records, out_dir) -> str | None:
 
 def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[Path] = (),
               out_dir=None, benchmark: Mapping | None = None,
-              paper_md: str | None = None) -> str:
+              paper_md: str | None = None, optimizer_md: str | None = None) -> str:
     """The Markdown report text."""
     parts = ["# cdpm-env: comparison of compensation methods\n"]
     cfg = summary.get("config")
@@ -473,9 +442,8 @@ def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[P
                      f"`{ss['main_trajectory']}`, paired by seed)\n\n" + wilcoxon_md(ss["wilcoxon"]))
     if paper_md:
         parts.append(paper_md.strip() + "\n")
-    if benchmark is not None:
-        parts.append("## Optimiser benchmark (centred and shifted+rotated test functions)\n\n"
-                     + benchmark_md(benchmark))
+    if optimizer_md:
+        parts.append(optimizer_md.strip() + "\n")
     if plots:
         base = Path(out_dir) if out_dir is not None else None
         parts.append("## Plots\n\n" + "\n".join(
@@ -500,7 +468,10 @@ def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = N
     write_json(summary, out_dir / "summary.json")
     files = make_plots(records, out_dir, summary) if plots else []
     paper_md = _paper_section(records, out_dir) if paper else None
+    from experiments.optimizer_report import optimizer_section
+
+    optimizer_md, _ = optimizer_section(records, benchmark, out_dir, plots)
     text = report_md(records, summary, plots=files, out_dir=out_dir, benchmark=benchmark,
-                     paper_md=paper_md)
+                     paper_md=paper_md, optimizer_md=optimizer_md)
     atomic_write(out_dir / "report.md", text)
     return summary

@@ -1,0 +1,256 @@
+"""The optimiser section of the report: BBOB tables and ECDFs, and the direct-tuning results.
+
+:func:`optimizer_section` returns the Markdown (and writes its PNGs); ``experiments.report`` calls
+it. Two parts:
+
+- BBOB (:mod:`experiments.optimizer_benchmark`): the fraction of (run, target) pairs hit at the
+  final budget per dimension, ERT / d per function group, the centre-bias ratio (instance vs
+  re-centred twin), and the runtime ECDFs against evaluations / d, one panel per dimension;
+- direct tuning (``direct-*`` methods, :mod:`cdpm_env.compensation.direct`): AT_p per method
+  (median [quartiles] over seeds), the anytime AT_p against measurements per target (the largest
+  true error, over the targets, of each target's incumbent after j measurements: the best
+  measured point so far), the ECDF of (target, precision) pairs for the precisions 2, 1, 0.5,
+  0.3 mm against measurements, paired Wilcoxon tests between the direct methods (by seed,
+  :func:`experiments.stats.paired_wilcoxon`) and ISSA against SSA; ``best`` and ``ilc``, where
+  they ran, are reference lines.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from experiments import stats
+
+#: Precisions (mm) of the direct-tuning ECDF.
+DIRECT_PRECISIONS_MM = (2.0, 1.0, 0.5, 0.3)
+#: Reference methods drawn as lines on the direct-tuning plot, where present.
+REFERENCES = ("best", "ilc")
+
+
+def _fmt(v, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "inf" if isinstance(v, float) and np.isinf(v) else "-"
+    return f"{v:.{digits}g}"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _figure(figsize):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path) -> Path:
+    import io
+
+    from cdpm_env.fileio import atomic_write
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return atomic_write(path, buf.getvalue())
+
+
+# ------------------------------------------------------------------------------------ BBOB
+
+
+def bbob_md(summary: Mapping) -> str:
+    """Tables of the BBOB summary (:func:`experiments.optimizer_benchmark.summarize`)."""
+    hf = summary.get("hit_fraction", {})
+    dims = sorted({int(d) for v in hf.values() for d in v})
+    parts = ["Fraction of (run, target) pairs hit at the final budget (COCO's 51 targets "
+             "10^2 ... 10^-8; f1-f24 x instances; BO at its own, smaller, budget):\n",
+             _table(["method", *(f"d={d}" for d in dims)],
+                    [[f"`{o}`", *(_fmt(v.get(str(d)), 2) for d in dims)]
+                     for o, v in hf.items() if v])]
+    er = summary.get("ert", {})
+    groups = [g for g in ("separable", "moderate", "ill-conditioned", "multimodal",
+                          "weakly structured")]
+    rows = [[f"`{o}`", d, *(_fmt(v[d].get(g)) for g in groups)]
+            for o, v in er.items() for d in v]
+    if rows:
+        parts.append(f"\nERT / d (evaluations per dimension) to Delta f = "
+                     f"{summary.get('ert_target', 0.1):.0e}, pooled over the functions of each "
+                     f"group (inf: no run hit it):\n")
+        parts.append(_table(["method", "d", *groups], rows))
+    cb = summary.get("centre_bias", {})
+    rows = [[f"`{o}`", _fmt(b.get("ratio")), ", ".join(f"{k}: {_fmt(x)}" for k, x in
+                                                       b.get("pairs", {}).items())]
+            for o, b in cb.items() if b.get("pairs")]
+    if rows:
+        parts.append("\nCentre-bias ratio (Kudela 2022): median final error on the BBOB "
+                     "instances / on their re-centred twins (optimum moved to the origin, same "
+                     "f_opt); > 10 flags a pull towards the origin:\n")
+        parts.append(_table(["method", "ratio", "per dimension"], rows))
+    return "\n".join(parts)
+
+
+def plot_bbob_ecdf(summary: Mapping, path) -> Path | None:
+    ec = summary.get("ecdf", {})
+    dims = sorted({int(d) for v in ec.values() for d in v})
+    if not dims:
+        return None
+    b = np.asarray(summary["ecdf_budgets"])
+    fig = _figure((3.2 * len(dims), 3.2))
+    axes = fig.subplots(1, len(dims), sharey=True, squeeze=False)[0]
+    for ax, d in zip(axes, dims):
+        for opt, v in ec.items():
+            if str(d) in v:
+                ax.step(b, v[str(d)], where="post", label=opt)
+        ax.set_xscale("log")
+        ax.set_title(f"BBOB f1-f24, d = {d}")
+        ax.set_xlabel("evaluations / d")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("fraction of (run, target) pairs")
+    axes[-1].legend(fontsize=7)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------- direct tuning
+
+
+def _direct_records(records):
+    return [r for r in records if str(r.get("method", "")).startswith("direct-")
+            and "direct_trace" in r]
+
+
+def incumbent_true_errors(trace: Mapping) -> np.ndarray:
+    """``(n_targets, budget)``: true error of each target's best measured point after j
+    measurements (NaN-padded rows carry their last value)."""
+    meas = np.asarray(trace["measured_mm"], dtype=np.float64)
+    true = np.asarray(trace["true_mm"], dtype=np.float64)
+    meas = np.where(np.isnan(meas), np.inf, meas)
+    out = np.empty_like(true)
+    for j in range(true.shape[1]):  # budget columns (tens), targets batched
+        k = np.argmin(meas[:, : j + 1], axis=1)
+        out[:, j] = true[np.arange(true.shape[0]), k]
+    return out
+
+
+def direct_curves(records) -> dict:
+    """``{method: {"atp": (budget,) median over seeds of the anytime AT_p, "ecdf": {precision:
+    (budget,)}}}`` from the records' traces."""
+    out = {}
+    for m in stats.ordered_unique(r["method"] for r in _direct_records(records)):
+        incs = [incumbent_true_errors(r["direct_trace"]) for r in _direct_records(records)
+                if r["method"] == m]
+        n = min(i.shape[1] for i in incs)
+        stack = np.stack([i[:, :n] for i in incs])  # (seeds, targets, budget)
+        out[m] = {"atp": np.median(stack.max(axis=1), axis=0).tolist(),
+                  "ecdf": {str(p): np.mean(stack <= p, axis=(0, 1)).tolist()
+                           for p in DIRECT_PRECISIONS_MM}}
+    return out
+
+
+def plot_direct(records, curves: Mapping, path) -> Path | None:
+    if not curves:
+        return None
+    fig = _figure((10.0, 4.0))
+    ax1, ax2 = fig.subplots(1, 2)
+    for m, c in curves.items():
+        j = np.arange(1, len(c["atp"]) + 1)
+        ax1.plot(j, c["atp"], label=m)
+        ax2.plot(j, np.mean([c["ecdf"][str(p)] for p in DIRECT_PRECISIONS_MM], axis=0),
+                 label=m)
+    for ref in REFERENCES:
+        v = [r["atp_mm"] for r in records if r.get("method") == ref
+             and r.get("trajectory") == "line"]
+        if v:
+            ax1.axhline(float(np.median(v)), ls="--", color="k" if ref == "best" else "grey",
+                        label=f"{ref} (AT_p, median)")
+    ax1.set_yscale("log")
+    ax1.set_xlabel("rig measurements per target")
+    ax1.set_ylabel("anytime AT_p: max over targets of the incumbent's true error (mm)")
+    ax1.legend(fontsize=7)
+    ax1.grid(alpha=0.3)
+    ax2.set_xlabel("rig measurements per target")
+    ax2.set_ylabel("fraction of (target, precision) pairs, 2/1/0.5/0.3 mm")
+    ax2.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
+    recs = [r for r in records if r.get("trajectory") == "line"]
+    methods = stats.ordered_unique(r["method"] for r in _direct_records(recs))
+    if not methods:
+        return ""
+    rows = []
+    for m in [*methods, *(x for x in REFERENCES if any(r.get("method") == x for r in recs))]:
+        v = [r["atp_mm"] for r in recs if r.get("method") == m]
+        q = stats.quartiles(v)
+        meas = [r["measurements"] for r in recs if r.get("method") == m]
+        c = curves.get(m, {}).get("ecdf", {})
+        rows.append([f"`{m}`", f"{_fmt(q['median'])} [{_fmt(q['q25'])}, {_fmt(q['q75'])}]",
+                     _fmt(float(np.median(meas)), 4), len(v),
+                     *(_fmt(c[str(p)][-1], 2) if str(p) in c else "-"
+                       for p in DIRECT_PRECISIONS_MM)])
+    text = ("AT_p on P2P3 (the evaluation protocol of every method: barycentre of the repeated "
+            "runs) per method, median [quartiles] over seeds; measurements: rig measurements "
+            "that built the compensation; the last columns: fraction of targets whose final "
+            "command has a true error within the precision.\n\n")
+    text += _table(["method", "AT_p mm", "measurements", "seeds",
+                    *(f"<= {p} mm" for p in DIRECT_PRECISIONS_MM)], rows)
+    atp = {m: stats.by_seed(recs, m) for m in methods}
+    med = {m: stats.median(atp[m].values()) for m in methods}
+    order = sorted(methods, key=lambda m: med[m])
+    if len(order) >= 2:
+        text += (f"\nSpread of the medians: {_fmt(med[order[0]])} mm (`{order[0]}`) to "
+                 f"{_fmt(med[order[-1]])} mm (`{order[-1]}`).\n")
+    wrows = []
+    pairs = [(order[0], m) for m in order[1:]]
+    if "direct-issa" in methods and "direct-ssa" in methods:
+        pairs.append(("direct-issa", "direct-ssa"))
+    for a, b in dict.fromkeys(pairs):
+        w = stats.paired_wilcoxon(atp[a], atp[b])
+        wrows.append([f"`{a}`", f"`{b}`", w["n"], _fmt(w["median_diff"]),
+                      _fmt(w["pvalue"]) if w["status"] == "ok" else w["reason"]])
+    if wrows:
+        text += ("\nPaired Wilcoxon signed-rank tests of AT_p (by seed; median a - b in mm):\n\n"
+                 + _table(["a", "b", "n", "median a - b", "p"], wrows))
+    if "direct-issa" in methods and "direct-ssa" in methods:
+        w = stats.paired_wilcoxon(atp["direct-issa"], atp["direct-ssa"])
+        verdict = ("cannot be decided (" + w["reason"] + ")" if w["status"] != "ok" else
+                   ("ISSA is better" if w["median_diff"] < 0 else "ISSA is not better")
+                   + f" (median difference {_fmt(w['median_diff'])} mm, p = {_fmt(w['pvalue'])}"
+                   + (", significant at 5 %" if w["pvalue"] < 0.05 else ", not significant")
+                   + ")")
+        text += f"\nISSA against SSA on the rig (the paper's Fig. 4 claim): {verdict}.\n"
+    return text
+
+
+def optimizer_section(records: Sequence[Mapping], bench: Mapping | None, out_dir=None,
+                      plots: bool = True) -> tuple[str, list[Path]]:
+    """The section's Markdown and the PNGs it wrote."""
+    parts, files = [], []
+    out = Path(out_dir) if out_dir is not None else None
+    if bench is not None:
+        summary = bench.get("summary", bench)
+        if "hit_fraction" in summary:
+            parts.append("### BBOB (COCO conventions, through ioh)\n\n" + bbob_md(summary))
+            if plots and out is not None:
+                f = plot_bbob_ecdf(summary, out / "bbob_ecdf.png")
+                if f is not None:
+                    files.append(f)
+                    parts.append(f"![bbob_ecdf]({f.name})\n")
+    curves = direct_curves(records)
+    md = direct_md(records, curves)
+    if md:
+        parts.append("### Tuning directly on the rig (budget: measurements)\n\n" + md)
+        if plots and out is not None:
+            f = plot_direct(records, curves, out / "direct_tuning.png")
+            if f is not None:
+                files.append(f)
+                parts.append(f"![direct_tuning]({f.name})\n")
+    if not parts:
+        return "", files
+    return "## Optimisers\n\n" + "\n".join(parts), files
