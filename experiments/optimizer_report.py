@@ -68,8 +68,8 @@ def bbob_md(summary: Mapping) -> str:
     """Tables of the BBOB summary (:func:`experiments.optimizer_benchmark.summarize`)."""
     hf = summary.get("hit_fraction", {})
     dims = sorted({int(d) for v in hf.values() for d in v})
-    parts = ["Fraction of (run, target) pairs hit at the final budget (COCO's 51 targets "
-             "10^2 ... 10^-8; f1-f24 x instances; BO at its own, smaller, budget):\n",
+    parts = [("Fraction of (run, target) pairs hit at the final budget (COCO's 51 targets "
+             "10^2 ... 10^-8; f1-f24 x instances; BO at its own, smaller, budget):\n"),
              _table(["method", *(f"d={d}" for d in dims)],
                     [[f"`{o}`", *(_fmt(v.get(str(d)), 2) for d in dims)]
                      for o, v in hf.items() if v])]

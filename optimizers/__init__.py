@@ -67,13 +67,13 @@ def get(name: str):
 
 __all__ = [
     "CMAES",
-    "BayesianOptimization",
     "DEFAULT_BUDGET",
     "ISSA",
     "PSO",
     "SSA",
     "AskTell",
     "AskTellOptimizer",
+    "BayesianOptimization",
     "BudgetExhausted",
     "BudgetedObjective",
     "DifferentialEvolution",

@@ -4,18 +4,20 @@ The method (Balandat et al., "BoTorch", NeurIPS 2020; Ament et al., "Unexpected 
 expected improvement", NeurIPS 2023, for the log-EI family):
 
 - the search runs in the unit cube ``z in [0, 1]^d`` (``x = low + z (high - low)``);
-- an initial scrambled Sobol design of ``n_init`` points (default ``max(4, 2 d)``, at most half
-  the budget) from :class:`scipy.stats.qmc.Sobol` seeded by the run's Generator;
+- an initial Latin hypercube design of ``n_init`` points (default ``max(4, 2 d)``, at most half
+  the budget) from :class:`scipy.stats.qmc.LatinHypercube` seeded by the run's Generator;
 - then batches of ``batch_size`` points (default 4): a :class:`botorch.models.SingleTaskGP`
   (Matern-5/2 ARD, inferred homoscedastic noise, outcome standardised) fitted by
   :func:`botorch.fit.fit_gpytorch_mll` on ``-f`` (BoTorch maximises), and the batch that maximises
   :class:`botorch.acquisition.logei.qLogNoisyExpectedImprovement` (noisy observations, so the
   incumbent is the GP's, not the best noisy value) through :func:`botorch.optim.optimize_acqf`.
 
-Every random draw is seeded from the run's Generator: the Sobol design, the QMC sampler of the
+Every random draw is seeded from the run's Generator: the initial design, the QMC sampler of the
 acquisition, the restarts of ``optimize_acqf`` (its ``seed`` option) and, for the GP fit, torch's
 global generator inside :func:`torch.random.fork_rng` (restored afterwards), so a run changes no
-global state and the same seed gives the same points.
+global state and the same seed gives the same points. Torch runs single-threaded inside the
+state's calls (``torch.set_num_threads(1)``, restored afterwards): for these small GPs its
+intra-op threads only compete, and on a shared machine they made a run ten times slower.
 
 ``recommend()`` of the state is the evaluated point with the best posterior mean: with noisy
 observations the best *measured* value is biased low (the winner's curse), the GP mean is not.
@@ -24,6 +26,7 @@ The cost is cubic in the number of evaluations: meant for budgets of tens to a f
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import warnings
 
@@ -40,6 +43,16 @@ def _quiet():
 
     warnings.simplefilter("ignore", RuntimeWarning)
     warnings.simplefilter("ignore", BotorchWarning)
+
+
+@contextlib.contextmanager
+def _single_thread(torch):
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 class BOState(AskTell):
@@ -91,8 +104,12 @@ class BOState(AskTell):
     def ask(self):
         if self.Z.shape[0] == 0:
             k = min(self.n_init, self.remaining)
-            Z = qmc.Sobol(self.d, scramble=True, seed=self._seed()).random(k)
+            Z = qmc.LatinHypercube(self.d, seed=self._seed()).random(k)
             return self._to_x(Z)
+        with _single_thread(self.torch):
+            return self._to_x(self._propose())
+
+    def _propose(self):
         torch = self.torch
         from botorch.acquisition.logei import qLogNoisyExpectedImprovement
         from botorch.optim import optimize_acqf
@@ -110,8 +127,7 @@ class BOState(AskTell):
             cand, _ = optimize_acqf(acq, box, q=k, num_restarts=self.num_restarts,
                                     raw_samples=self.raw_samples,
                                     options={"seed": self._seed(), "maxiter": 100})
-        Z = np.clip(cand.detach().numpy().astype(np.float64), 0.0, 1.0)
-        return self._to_x(Z)
+        return np.clip(cand.detach().numpy().astype(np.float64), 0.0, 1.0)
 
     def tell(self, X, f):
         Z = (np.asarray(X, dtype=np.float64) - self.low) / (self.high - self.low)
@@ -131,9 +147,10 @@ class BOState(AskTell):
         if self.Z.shape[0] < 3:
             j = int(np.argmax(self.y))
         else:
-            model, Zt = self._fit()
-            with self.torch.no_grad():
-                j = int(np.argmax(model.posterior(Zt).mean.numpy()[:, 0]))
+            with _single_thread(self.torch):
+                model, Zt = self._fit()
+                with self.torch.no_grad():
+                    j = int(np.argmax(model.posterior(Zt).mean.numpy()[:, 0]))
         return self._to_x(self.Z[j]), float(-self.y[j])
 
 

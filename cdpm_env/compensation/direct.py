@@ -10,9 +10,14 @@ puts the *measured* end-effector on the target, with a budget counted in rig mea
   is a cable-length correction dl'' = l(target + u) - l(target) restricted to consistent lengths:
   on the redundant 4-cable rig the other two directions of dl'' only stretch the cables against
   each other (``CorrectionProblem``), which a position measurement does not see.
-- The box: +-``first_box_mm`` around u = 0 for the first target, then +-``box_mm`` around the
-  previous target's result (the error changes slowly along a path). The optimiser works in
-  y = u - centre.
+- The box: target k's offset is searched in +-``box_mm`` around the previous target's result
+  (the error changes slowly along a path), the first targets in the wider boxes
+  ``start_boxes_mm`` (the first around u = 0, the nominal command). The first targets are
+  special on a rig with pulley friction: the first move leaves the home pose, where the friction
+  state is reset, and the second is the first to come from a target. On ``li2023`` (seeds 0-5)
+  the offsets that zero the error reach 10.9 mm at the first target, jump by 2.4-2.7 mm to the
+  second and by at most 0.66 mm (one seed: 1.6 mm) between later neighbours, hence the defaults
+  (12, 4) mm and 1.5 mm (chosen on those seeds). The optimiser works in y = u - centre.
 - The objective: ``||measured - target||`` (mm) of one measurement: sensor noise, friction
   hysteresis and everything else the rig has are in it.
 - The approach: the final run executes the targets in order from the home pose, so the friction
@@ -46,8 +51,9 @@ def small_budget_options(optimizer: str, budget: int, d: int = 2) -> dict:
 
     The library defaults (population 30 for SSA, 15 d for DE, 40 particles) exceed a budget of 20
     before the first update; here every population method gets about a fifth of its budget per
-    generation (at least 4), CMA-ES keeps pycma's 4 + 3 ln d and gets its noise handling, random
-    search draws everything at once, BO proposes batches of 4 after a Sobol design of max(4, 2d).
+    generation (at least 4), CMA-ES keeps pycma's 4 + 3 ln d, starts at the centre of the box
+    (the previous target's result) with sigma0 = 0.25 of the box and gets its noise handling,
+    random search draws everything at once, BO proposes batches of 4 after a Sobol design of max(4, 2d).
     """
     pop = max(4, int(budget) // 5)
     if optimizer in ("issa", "ssa"):
@@ -57,7 +63,7 @@ def small_budget_options(optimizer: str, budget: int, d: int = 2) -> dict:
     if optimizer == "pso":
         return {"swarm_size": pop}
     if optimizer == "cmaes":
-        return {"noise_handling": True}
+        return {"noise_handling": True, "x0": np.zeros(d), "sigma0": 0.25}
     if optimizer == "random":
         return {"batch_size": int(budget)}
     if optimizer == "bo":
@@ -74,8 +80,8 @@ class DirectTuning(CommandLayer):
         optimizer: str = "cmaes",
         measurements_per_point: int = DEFAULT_MEASUREMENTS_PER_POINT,
         seed: int = 0,
-        box_mm: float = 3.0,
-        first_box_mm: float = 12.0,
+        box_mm: float = 1.5,
+        start_boxes_mm: tuple[float, ...] = (12.0, 4.0),
         approach: int = 2,
         optimizer_options: dict | None = None,
     ) -> None:
@@ -87,15 +93,17 @@ class DirectTuning(CommandLayer):
                              f"{', '.join(optimizers.available())}")
         if int(measurements_per_point) < 1:
             raise ValueError(f"measurements_per_point must be >= 1, got {measurements_per_point}")
-        if not (box_mm > 0 and first_box_mm > 0):
-            raise ValueError(f"box_mm and first_box_mm must be > 0, got {box_mm}, {first_box_mm}")
+        start_boxes_mm = tuple(float(b) for b in start_boxes_mm)
+        if not (box_mm > 0 and all(b > 0 for b in start_boxes_mm)):
+            raise ValueError(f"box_mm and start_boxes_mm must be > 0, got {box_mm}, "
+                             f"{start_boxes_mm}")
         if int(approach) < 1:
             raise ValueError(f"approach must be >= 1 previous target, got {approach}")
         self.optimizer = optimizer
         self.budget = int(measurements_per_point)
         self.seed = seed
         self.box_mm = float(box_mm)
-        self.first_box_mm = float(first_box_mm)
+        self.start_boxes_mm = start_boxes_mm
         self.approach = int(approach)
         opts = small_budget_options(optimizer, self.budget)
         opts.update(optimizer_options or {})
@@ -146,7 +154,7 @@ class DirectTuning(CommandLayer):
         self.optimization_results, self.traces = [], []
         for k in range(n):
             centre = offsets[k - 1] if k else np.zeros(2)
-            half = self.first_box_mm if k == 0 else self.box_mm
+            half = self.start_boxes_mm[k] if k < len(self.start_boxes_mm) else self.box_mm
             prefix = np.vstack([rig.home_command_mm[None, :], commands[:k]])[-self.approach:]
             objective, trace = self._measure(rig, targets[k], centre, prefix)
             res = opt.minimize(objective, np.tile([-half, half], (2, 1)), self.budget,
