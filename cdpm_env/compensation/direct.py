@@ -21,11 +21,14 @@ puts the *measured* end-effector on the target, with a budget counted in rig mea
 - The objective: ``||measured - target||`` (mm) of one measurement: sensor noise, friction
   hysteresis and everything else the rig has are in it.
 - The approach: the final run executes the targets in order from the home pose, so the friction
-  state at target k depends on where the end-effector came from. Each candidate is therefore
-  executed after the last ``approach`` (default 2) commands of the final run before it (the home
-  command, then the tuned commands of the previous targets), unmeasured, then measured: one rig call per batch
-  (:meth:`cdpm_env.sim.rig.Rig.execute` with a measure mask), so that a population or a BO batch
-  costs one round trip.
+  state at target k depends on the whole way there: a pulley whose cable changes by less than
+  the friction play from target to target keeps its state over many targets. Each candidate is
+  therefore executed after the final run's commands before it (the home command, then the tuned
+  commands of the previous targets; ``approach`` limits that to the last few), unmeasured, then
+  measured: one rig call per batch (:meth:`cdpm_env.sim.rig.Rig.execute` with a measure mask),
+  so that a population or a BO batch costs one round trip. Replaying only the last 2 or 8
+  commands left the tuned and the final true errors of a target apart by up to 1.4 mm on
+  ``li2023`` seed 0; the whole way agrees to ~0.1 mm.
 - The result per target: the optimiser's ``x`` (the best measured point; BO: best posterior mean).
 
 ``optimizer_options`` go to ``minimize``; :func:`small_budget_options` sizes the populations for
@@ -82,7 +85,7 @@ class DirectTuning(CommandLayer):
         seed: int = 0,
         box_mm: float = 1.5,
         start_boxes_mm: tuple[float, ...] = (12.0, 4.0),
-        approach: int = 2,
+        approach: int | None = None,
         optimizer_options: dict | None = None,
     ) -> None:
         super().__init__(env)
@@ -97,14 +100,14 @@ class DirectTuning(CommandLayer):
         if not (box_mm > 0 and all(b > 0 for b in start_boxes_mm)):
             raise ValueError(f"box_mm and start_boxes_mm must be > 0, got {box_mm}, "
                              f"{start_boxes_mm}")
-        if int(approach) < 1:
-            raise ValueError(f"approach must be >= 1 previous target, got {approach}")
+        if approach is not None and int(approach) < 1:
+            raise ValueError(f"approach must be None (the whole way) or >= 1, got {approach}")
         self.optimizer = optimizer
         self.budget = int(measurements_per_point)
         self.seed = seed
         self.box_mm = float(box_mm)
         self.start_boxes_mm = start_boxes_mm
-        self.approach = int(approach)
+        self.approach = None if approach is None else int(approach)
         opts = small_budget_options(optimizer, self.budget)
         opts.update(optimizer_options or {})
         self.optimizer_options = opts
@@ -155,7 +158,9 @@ class DirectTuning(CommandLayer):
         for k in range(n):
             centre = offsets[k - 1] if k else np.zeros(2)
             half = self.start_boxes_mm[k] if k < len(self.start_boxes_mm) else self.box_mm
-            prefix = np.vstack([rig.home_command_mm[None, :], commands[:k]])[-self.approach:]
+            prefix = np.vstack([rig.home_command_mm[None, :], commands[:k]])
+            if self.approach is not None:
+                prefix = prefix[-self.approach:]
             objective, trace = self._measure(rig, targets[k], centre, prefix)
             res = opt.minimize(objective, np.tile([-half, half], (2, 1)), self.budget,
                                int(seeds[k]), **self.optimizer_options)
