@@ -13,9 +13,10 @@ expected improvement", NeurIPS 2023, for the log-EI family):
   incumbent is the GP's, not the best noisy value) through :func:`botorch.optim.optimize_acqf`.
 
 Every random draw is seeded from the run's Generator: the initial design, the QMC sampler of the
-acquisition, the restarts of ``optimize_acqf`` (its ``seed`` option) and, for the GP fit, torch's
-global generator inside :func:`torch.random.fork_rng` (restored afterwards), so a run changes no
-global state and the same seed gives the same points. Torch runs single-threaded inside the
+acquisition, the restarts of ``optimize_acqf`` (its ``seed`` option) and whatever else draws from
+torch's global generator (the GP fit's retries, baseline pruning): every BoTorch call runs inside
+:func:`torch.random.fork_rng` with a seed from the run's Generator, so a run leaves the global
+state as it found it and the same seed gives the same points. Torch runs single-threaded inside the
 state's calls (``torch.set_num_threads(1)``, restored afterwards): for these small GPs its
 intra-op threads only compete, and on a shared machine they made a run ten times slower.
 
@@ -46,11 +47,15 @@ def _quiet():
 
 
 @contextlib.contextmanager
-def _single_thread(torch):
+def _scoped_torch(torch, seed: int):
+    """Torch single-threaded and its global generator seeded by ``seed``, both restored after."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        yield
+        with torch.random.fork_rng(), warnings.catch_warnings():
+            _quiet()
+            torch.manual_seed(seed)
+            yield
     finally:
         torch.set_num_threads(n)
 
@@ -94,10 +99,7 @@ class BOState(AskTell):
         Zt = torch.as_tensor(self.Z, dtype=torch.float64)
         yt = torch.as_tensor(self.y[:, None], dtype=torch.float64)
         model = SingleTaskGP(Zt, yt, outcome_transform=Standardize(m=1))
-        with torch.random.fork_rng(), warnings.catch_warnings():
-            _quiet()
-            torch.manual_seed(self._seed())
-            fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+        fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
         self.model = model
         return model, Zt
 
@@ -106,7 +108,7 @@ class BOState(AskTell):
             k = min(self.n_init, self.remaining)
             Z = qmc.LatinHypercube(self.d, seed=self._seed()).random(k)
             return self._to_x(Z)
-        with _single_thread(self.torch):
+        with _scoped_torch(self.torch, self._seed()):
             return self._to_x(self._propose())
 
     def _propose(self):
@@ -121,12 +123,9 @@ class BOState(AskTell):
                                         seed=self._seed())
         acq = qLogNoisyExpectedImprovement(model, Zt, sampler=sampler, cache_root=False)
         box = torch.stack([torch.zeros(self.d), torch.ones(self.d)]).to(torch.float64)
-        with torch.random.fork_rng(), warnings.catch_warnings():
-            _quiet()
-            torch.manual_seed(self._seed())
-            cand, _ = optimize_acqf(acq, box, q=k, num_restarts=self.num_restarts,
-                                    raw_samples=self.raw_samples,
-                                    options={"seed": self._seed(), "maxiter": 100})
+        cand, _ = optimize_acqf(acq, box, q=k, num_restarts=self.num_restarts,
+                                raw_samples=self.raw_samples,
+                                options={"seed": self._seed(), "maxiter": 100})
         return np.clip(cand.detach().numpy().astype(np.float64), 0.0, 1.0)
 
     def tell(self, X, f):
@@ -147,7 +146,7 @@ class BOState(AskTell):
         if self.Z.shape[0] < 3:
             j = int(np.argmax(self.y))
         else:
-            with _single_thread(self.torch):
+            with _scoped_torch(self.torch, self._seed()):
                 model, Zt = self._fit()
                 with self.torch.no_grad():
                     j = int(np.argmax(model.posterior(Zt).mean.numpy()[:, 0]))

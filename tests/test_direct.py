@@ -1,0 +1,127 @@
+"""Tuning on the rig: the rig's measure mask, DirectTuning, the direct-* methods, BO, UH-CMA-ES."""
+
+import numpy as np
+import pytest
+
+import optimizers
+from cdpm_env.compensation.direct import DirectTuning
+from cdpm_env.envs.compensation import CompensationEnv
+from cdpm_env.sim.rig import Rig
+from experiments import methods
+
+TARGETS = np.array([[-150.0, 150.0], [-138.0, 138.0], [-126.0, 126.0]])
+
+
+def _commands(rig, n=6):
+    P = np.column_stack([np.linspace(-200, 200, n), np.linspace(100, -100, n)])
+    return rig.mechanism.nominal_command(P)
+
+
+def test_measure_mask_counts_and_moves_like_unmasked():
+    a, b = Rig("li2023", truth_seed=4), Rig("li2023", truth_seed=4)
+    C = _commands(a)
+    mask = np.array([False, True, False, False, True, True])
+    ra = a.execute(C, measure=mask)
+    rb = b.execute(C, measure=False)
+    assert a.measurements == 3 and b.measurements == 0
+    np.testing.assert_array_equal(ra.position_mm, rb.position_mm)  # moves do not depend on it
+    assert np.all(np.isnan(ra.measured_mm[~mask])) and np.all(np.isfinite(ra.measured_mm[mask]))
+    # the noise of the measured rows: the next 3 draws of the noise stream
+    c = Rig("li2023", truth_seed=4)
+    z = c._noise_rng.standard_normal((3, 2))
+    np.testing.assert_allclose(ra.measured_mm[mask], ra.position_mm[mask]
+                               + c.truth.noise_sigma_mm * z)
+    with pytest.raises(ValueError, match="measure"):
+        a.execute(C, measure=np.ones(5, dtype=bool))
+
+
+def _layer(opt="random", budget=6, seed=0, **kw):
+    env = CompensationEnv(scenario="li2023", trajectory=TARGETS, rig_seed=seed)
+    return env, DirectTuning(env, optimizer=opt, measurements_per_point=budget, seed=seed, **kw)
+
+
+def test_direct_tuning_counts_measurements_and_reproduces_the_final_run():
+    env, lay = _layer("random", budget=6)
+    lay.reset(seed=0)
+    assert env.rig.measurements == 3 * 6  # the moves of each approach are not measurements
+    assert [r.nfev for r in lay.optimization_results] == [6, 6, 6]
+    # the final run from home executes the tuned commands; each target's true position is
+    # the one the chosen candidate had while tuning (same approach, same friction state)
+    env.rig.reset()
+    res = env.rig.execute(env.nominal_commands_mm + env.feedforward_mm, measure=False)
+    final = np.linalg.norm(res.position_mm - TARGETS, axis=1)
+    chosen = [t["true_mm"][np.argmin(t["measured_mm"])] for t in lay.traces]
+    np.testing.assert_allclose(final, chosen, atol=1e-6)
+    # the search box: first target +-12 mm around the nominal command, then around the last
+    assert np.all(np.abs(lay.offsets_mm[0]) <= 12.0)
+    assert np.all(np.abs(lay.offsets_mm[2] - lay.offsets_mm[1]) <= 4.0 + 1e-12)
+
+
+def test_direct_tuning_is_reproducible_and_rejects_other_points():
+    _, a = _layer("issa", budget=10, seed=3)
+    _, b = _layer("issa", budget=10, seed=3)
+    a.reset(seed=3)
+    b.reset(seed=3)
+    np.testing.assert_array_equal(a.offsets_mm, b.offsets_mm)
+    with pytest.raises(ValueError, match="targets"):
+        a.command_for(TARGETS[:2])
+    with pytest.raises(ValueError, match="optimizer"):
+        _layer("nope")
+
+
+def test_direct_methods_registered_once():
+    names = [m for m in methods.REGISTRY if m.startswith("direct-")]
+    assert sorted(names) == sorted(f"direct-{o}" for o in methods.DIRECT_OPTIMIZERS)
+    assert {"issa", "ssa", "cmaes", "de", "pso", "random", "bo"} == set(methods.DIRECT_OPTIMIZERS)
+    for n in names:
+        spec = methods.parse_method(n)
+        assert spec.kind == "direct" and methods.REGISTRY[n].budget == 20
+    from experiments.cells import build_cells
+
+    cells = build_cells(["direct-de", "issa"], ["li2023"], [0], ["line", "circle"], quick=True,
+                        direct_budget=50)
+    direct = [c for c in cells if c.method == "direct-de"]
+    assert [c.budget for c in direct] == [50] and direct[0].trajectory == "line"
+
+
+def test_bo_reproducible_no_global_torch_state_and_recommends_an_evaluated_point():
+    torch = pytest.importorskip("torch")
+    seen = []
+
+    def f(X):
+        seen.append(X.copy())
+        return np.sum((X - 0.7) ** 2, axis=1)
+
+    state = torch.get_rng_state()
+    threads = torch.get_num_threads()
+    r1 = optimizers.get("bo").minimize(f, [[-2, 2]] * 2, 12, seed=5, num_restarts=2,
+                                       raw_samples=32, mc_samples=32)
+    assert torch.equal(state, torch.get_rng_state()) and torch.get_num_threads() == threads
+    r2 = optimizers.get("bo").minimize(f, [[-2, 2]] * 2, 12, seed=5, num_restarts=2,
+                                       raw_samples=32, mc_samples=32)
+    np.testing.assert_array_equal(r1.history, r2.history)
+    assert r1.nfev == 12 and [len(x) for x in seen[:4]] == [4, 4, 4, 4]  # LHS of 4, batches of 4
+    X = np.vstack(seen[:4])
+    row = np.flatnonzero(np.all(X == r1.x, axis=1))
+    assert row.size >= 1 and r1.fun == pytest.approx(f(r1.x[None])[0])
+    # with the best observed value as the recommendation, x is the argmin of the history
+    r3 = optimizers.get("bo").minimize(f, [[-2, 2]] * 2, 12, seed=5, num_restarts=2,
+                                       raw_samples=32, mc_samples=32, recommend="best")
+    assert r3.fun == r3.history[-1]
+
+
+def test_cmaes_noise_handling_reevaluates_points_of_the_generation():
+    batches = []
+
+    def f(X):
+        batches.append(X.copy())
+        return np.sum(X ** 2, axis=1)
+
+    optimizers.get("cmaes").minimize(f, [[-3, 3]] * 2, 60, seed=2, noise_handling=True)
+    lam = len(batches[0])
+    assert lam == 6  # pycma's 4 + 3 ln 2
+    re = batches[1]
+    assert 1 <= len(re) < lam
+    for x in re:  # every re-evaluated point is a point of the generation just evaluated
+        assert np.any(np.all(batches[0] == x, axis=1))
+    assert len(batches[2]) == lam  # then the next generation
