@@ -1,10 +1,10 @@
 """Scenario schema, loading and truth drawing."""
 
 import copy
+import tomllib
 
 import numpy as np
 import pytest
-import tomllib
 
 from cdpm_env.sim.scenario import (
     TRUTH_KEYS,

@@ -12,13 +12,13 @@ exact carries about ``T_pre`` when the end-effector sits at the commanded point.
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 GRAVITY_M_S2 = 9.81
 

@@ -39,6 +39,7 @@ order (all draws are made even when a sigma is 0, so changing one sigma never sh
 from __future__ import annotations
 
 import math
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -46,7 +47,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from cdpm_env.model.friction import half_width_mm
 from cdpm_env.model.mechanism import Mechanism, check_table_keys, weight_of
