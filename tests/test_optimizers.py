@@ -33,11 +33,13 @@ class Counting:
 
 
 def test_registry():
-    assert optimizers.available() == sorted(NAMES)
-    for name in NAMES:
+    # bo (BoTorch) is registered too; its GP makes the 20 000-evaluation tests below
+    # impractical, tests/test_direct.py checks it
+    assert optimizers.available() == sorted([*NAMES, "bo"])
+    for name in [*NAMES, "bo"]:
         opt = optimizers.get(name)
         assert opt.name == name and callable(opt.minimize)
-    with pytest.raises(KeyError, match="available: cmaes, de, issa"):
+    with pytest.raises(KeyError, match="available: bo, cmaes, de, issa"):
         optimizers.get("nope")
 
 
