@@ -275,7 +275,8 @@ def fake_paper(monkeypatch):
 def test_report_files_columns_and_public_schema(tmp_path, fake_paper):
     from experiments import optimizer_benchmark as benchmark
 
-    cfg = benchmark.BenchmarkConfig(("random",), ("sphere",), (2,), 60, (1, 2))
+    cfg = benchmark.BenchmarkConfig(("random",), (1,), (2,), (1,), 30, (1, 2),
+                                    recentred_dims=(2,))
     bench = benchmark.run_config(cfg)
     recs = synthetic_records()
     summary = report.write_all(recs, tmp_path, config={"quick": True}, benchmark=bench)
@@ -307,11 +308,11 @@ def test_report_files_columns_and_public_schema(tmp_path, fake_paper):
 
     md = (tmp_path / "report.md").read_text()
     assert "AT_p mm, median [q25, q75]" in md and "Wilcoxon" in md
-    assert "## Paper reproduction" in md and "Optimiser benchmark" in md
-    assert "sphere-2d" in md and "centre-bias ratio" in md
+    assert "## Paper reproduction" in md and "## Optimisers" in md and "BBOB" in md
+    assert "Centre-bias ratio" in md and "ERT / d" in md
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert {"atp_box_line.png", "trajectory_line.png", "errors_xy_line.png",
-            "convergence_line.png"} <= set(pngs)
+            "convergence_line.png", "bbob_ecdf.png"} <= set(pngs)
     assert all((tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     assert not list(tmp_path.glob(".*.tmp"))
 
@@ -364,7 +365,8 @@ def test_cli_configuration():
 def test_benchmark_tasks_merge_like_run_config():
     from experiments import optimizer_benchmark as benchmark
 
-    cfg = benchmark.BenchmarkConfig(("random", "de"), ("sphere",), (2,), 60, (1, 2))
+    cfg = benchmark.BenchmarkConfig(("random", "de"), (1,), (2,), (1,), 30, (1, 2),
+                                    recentred_dims=(2,))
     tasks = [compare.BenchmarkTask(dataclasses.replace(cfg, optimizers=(o,)))
              for o in cfg.optimizers]
     assert tasks[0].key() != tasks[1].key()
