@@ -170,13 +170,25 @@ def plot_direct(records, curves: Mapping, path) -> Path | None:
                         label=f"{ref} (AT_p, median)")
     ax1.set_yscale("log")
     ax1.set_xlabel("rig measurements per target")
-    ax1.set_ylabel("anytime AT_p: max over targets of the incumbent's true error (mm)")
+    ax1.set_ylabel("anytime AT_p (mm)")
+    ax1.set_title("max over targets of the incumbent's true error", fontsize=9)
     ax1.legend(fontsize=7)
     ax1.grid(alpha=0.3)
     ax2.set_xlabel("rig measurements per target")
-    ax2.set_ylabel("fraction of (target, precision) pairs, 2/1/0.5/0.3 mm")
+    ax2.set_ylabel("fraction of (target, precision) pairs")
+    ax2.set_title("ECDF, precisions 2, 1, 0.5, 0.3 mm", fontsize=9)
     ax2.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def _per_target_errors(records, method) -> dict:
+    """``{(seed, target index): barycentre error (mm)}`` of one method."""
+    out = {}
+    for r in records:
+        if r.get("method") == method and "errors_xy_mm" in r:
+            e = np.linalg.norm(np.asarray(r["errors_xy_mm"], dtype=np.float64), axis=1)
+            out.update({(r.get("seed"), k): float(v) for k, v in enumerate(e)})
+    return out
 
 
 def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
@@ -196,8 +208,9 @@ def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
                        for p in DIRECT_PRECISIONS_MM)])
     text = ("AT_p on P2P3 (the evaluation protocol of every method: barycentre of the repeated "
             "runs) per method, median [quartiles] over seeds; measurements: rig measurements "
-            "that built the compensation; the last columns: fraction of targets whose final "
-            "command has a true error within the precision.\n\n")
+            "that built the compensation; the last columns: fraction of (seed, target) pairs "
+            "whose incumbent (best measured point) has a true error within the precision after "
+            "the last measurement.\n\n")
     text += _table(["method", "AT_p mm", "measurements", "seeds",
                     *(f"<= {p} mm" for p in DIRECT_PRECISIONS_MM)], rows)
     atp = {m: stats.by_seed(recs, m) for m in methods}
@@ -217,14 +230,38 @@ def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
     if wrows:
         text += ("\nPaired Wilcoxon signed-rank tests of AT_p (by seed; median a - b in mm):\n\n"
                  + _table(["a", "b", "n", "median a - b", "p"], wrows))
+    # per target: the barycentre error of every (seed, target) pair, paired across methods
+    per = {m: _per_target_errors(recs, m) for m in methods}
+    common = set.intersection(*(set(v) for v in per.values()))
+    if len(methods) >= 3 and common:
+        from scipy.stats import friedmanchisquare
+
+        keys = sorted(common)
+        fr = friedmanchisquare(*([per[m][k] for k in keys] for m in methods))
+        text += (f"\nPer (seed, target) pair (barycentre error of each target, {len(keys)} pairs): "
+                 f"Friedman test across the {len(methods)} direct methods, p = "
+                 f"{_fmt(float(fr.pvalue))}.\n")
+    prow = []
+    for a, b in dict.fromkeys(pairs):
+        w = stats.paired_wilcoxon(per[a], per[b])
+        prow.append([f"`{a}`", f"`{b}`", w["n"], _fmt(w["median_diff"]),
+                     _fmt(w["pvalue"]) if w["status"] == "ok" else w["reason"]])
+    if prow:
+        text += ("\nPaired Wilcoxon signed-rank tests of the per-target error, paired by (seed, "
+                 "target):\n\n" + _table(["a", "b", "pairs", "median a - b mm", "p"], prow))
     if "direct-issa" in methods and "direct-ssa" in methods:
-        w = stats.paired_wilcoxon(atp["direct-issa"], atp["direct-ssa"])
-        verdict = ("cannot be decided (" + w["reason"] + ")" if w["status"] != "ok" else
-                   ("ISSA is better" if w["median_diff"] < 0 else "ISSA is not better")
-                   + f" (median difference {_fmt(w['median_diff'])} mm, p = {_fmt(w['pvalue'])}"
-                   + (", significant at 5 %" if w["pvalue"] < 0.05 else ", not significant")
-                   + ")")
-        text += f"\nISSA against SSA on the rig (the paper's Fig. 4 claim): {verdict}.\n"
+        w = stats.paired_wilcoxon(per["direct-issa"], per["direct-ssa"])
+        if w["status"] != "ok":
+            verdict = "cannot be decided (" + w["reason"] + ")"
+        elif w["pvalue"] >= 0.05:
+            verdict = (f"no significant difference (median difference "
+                       f"{_fmt(w['median_diff'])} mm, p = {_fmt(w['pvalue'])})")
+        else:
+            verdict = (("ISSA is better" if w["median_diff"] < 0 else "ISSA is worse")
+                       + f" (median difference {_fmt(w['median_diff'])} mm, p = "
+                         f"{_fmt(w['pvalue'])}, significant at 5 %)")
+        text += (f"\nISSA against SSA on the rig (the paper's Fig. 4 claim), per (seed, target) "
+                 f"pair: {verdict}.\n")
     return text
 
 
