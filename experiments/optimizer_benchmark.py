@@ -204,13 +204,17 @@ def run_one(optimizer_name: str, problem: Problem, budget: int, seed: int,
             return None
         options["residuals"] = problem.residuals
     ioh_problem = getattr(problem, "_ioh", None)
-    if logger is not None and ioh_problem is not None:
-        ioh_problem.attach_logger(logger)
+    if ioh_problem is not None:
+        ioh_problem.reset()  # a fresh run: ioh's evaluation count and best-so-far start anew
+        if logger is not None:
+            ioh_problem.attach_logger(logger)
     t0 = time.perf_counter()
     res = opt.minimize(problem.fun, problem.bounds, budget, _run_seed(seed, problem), **options)
     wall = time.perf_counter() - t0
-    if logger is not None and ioh_problem is not None:
-        ioh_problem.detach_logger()
+    if ioh_problem is not None:
+        ioh_problem.reset()  # closes the run in the logger's files
+        if logger is not None:
+            ioh_problem.detach_logger()
     hits = hit_evaluations(res.history, problem.f_opt)
     return {
         "optimizer": optimizer_name, "problem": problem.name, "group": problem.key,

@@ -79,12 +79,22 @@ def test_run_records_hits_consistent_with_history_and_summary():
 
 def test_ioh_logs_in_iohprofiler_format(tmp_path):
     probs = bm.bbob_problems((1,), (1,), (2,))
-    bm.run_benchmark(("random",), probs, 50, seeds=(1,), log_dir=tmp_path)
-    dats = list((tmp_path / "random").rglob("IOHprofiler_f1_DIM2.dat"))
-    assert len(dats) == 1
-    lines = dats[0].read_text().splitlines()
-    assert lines[0].split()[:2] == ["evaluations", "raw_y"]
-    assert 1 <= len(lines) - 1 <= 50  # one line per improvement
+    # two optimisers and two seeds on the same problem objects: four separate runs
+    recs = bm.run_benchmark(("random", "de"), probs, 50, seeds=(1, 2), log_dir=tmp_path)
+    for name in ("random", "de"):
+        dats = list((tmp_path / name).rglob("IOHprofiler_f1_DIM2.dat"))
+        assert len(dats) == 1
+        text = dats[0].read_text()
+        runs = [r.strip().splitlines() for r in text.split("evaluations raw_y") if r.strip()]
+        assert len(runs) == 2
+        for run, rec in zip(runs, [r for r in recs if r["optimizer"] == name]):
+            rows = np.array([line.split()[:2] for line in run], dtype=float)
+            assert rows[0, 0] == 1  # the first evaluation of a run is its first improvement
+            assert np.all(np.diff(rows[:, 0]) > 0) and rows[-1, 0] <= 50
+            # logged on improvement (and the run's last evaluation when it closes); raw_y is
+            # ioh's f - f_opt here
+            assert np.all(np.diff(rows[:-1, 1]) < 0)
+            assert rows[:, 1].min() == pytest.approx(rec["error"], rel=1e-6, abs=1e-9)
     meta = [f for f in (tmp_path / "random").iterdir() if f.suffix in (".json", ".info")]
     text = meta[0].read_text()
     assert "random" in text
