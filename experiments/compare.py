@@ -3,7 +3,7 @@
 Each cell (one method on one scenario, seed and trajectory) is pure and runs on a
 ``concurrent.futures`` executor (local processes by default, Dask on request); finished cells are
 cached under ``<out>/.cache/`` so an interrupted run resumes where it stopped. The optimiser
-benchmark (:mod:`experiments.optimizer_benchmark`, centred and shifted test functions) runs alongside as a
+benchmark (:mod:`experiments.optimizer_benchmark`, BBOB through ioh) runs alongside as a
 few more cached tasks. Outputs in ``--out`` (default ``results/``): ``results.csv`` (one row per
 cell), ``summary.json``, ``records.json`` (with the arrays), ``report.md`` and PNG plots.
 """
