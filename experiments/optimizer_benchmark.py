@@ -289,7 +289,9 @@ def summarize(records: Sequence[dict]) -> dict:
       ecdf_budgets]}}`` over the BBOB instances (not the twins);
     - ``hit_fraction``: ``{opt: {d: fraction hit at the final budget}}`` (the issue's table);
     - ``ert``: ``{opt: {d: {group: ERT / d at Delta f = ERT_TARGET}}}``;
-    - ``centre_bias``: ``{opt: {"ratio", "pairs": {dimension: ratio}}}`` (instances vs twins);
+    - ``centre_bias``: ``{opt: {"ratio", "pairs": {"bbob-<d>d" | "cdpm-<d>d": ratio}}}``: the
+      BBOB instances against their re-centred twins (``ratio``: all dimensions pooled), and the
+      compensation problems shifted against as they are;
     - ``cells``: ``{opt: {suite or problem: stats of the final error}}`` (median, quartiles).
     """
     t_idx = int(np.argmin(np.abs(np.log10(TARGETS) - np.log10(ERT_TARGET))))
@@ -313,16 +315,20 @@ def summarize(records: Sequence[dict]) -> dict:
                                         [r["nfev"] for r in rg]) / d
         out["ecdf"][opt], out["hit_fraction"][opt], out["ert"][opt] = ec, hf, er
         pairs = {}
-        for d in sorted({r["dim"] for r in recs}):
-            groups = {r["group"] for r in recs if r["dim"] == d and not r["shifted"]}
-            s = [r["error"] for r in recs if r["dim"] == d and r["shifted"] and r["group"] in groups]
-            c = [r["error"] for r in recs if r["dim"] == d and not r["shifted"]]
-            if s and c:
-                pairs[f"{d}d"] = _ratio(s, c)
-        twinned = {r["group"] for r in recs if not r["shifted"]}
+        for suite in ("bbob", "cdpm"):
+            rs = [r for r in recs if (r["suite"] == "cdpm") == (suite == "cdpm")]
+            for d in sorted({r["dim"] for r in rs}):
+                rd = [r for r in rs if r["dim"] == d]
+                twins = {r["group"] for r in rd if not r["shifted"]}
+                s = [r["error"] for r in rd if r["shifted"] and r["group"] in twins]
+                c = [r["error"] for r in rd if not r["shifted"]]
+                if s and c:
+                    pairs[f"{suite}-{d}d"] = _ratio(s, c)
+        bb = [r for r in recs if r["suite"] != "cdpm"]
+        twinned = {r["group"] for r in bb if not r["shifted"]}
         out["centre_bias"][opt] = {
-            "ratio": _ratio([r["error"] for r in recs if r["shifted"] and r["group"] in twinned],
-                            [r["error"] for r in recs if not r["shifted"]]),
+            "ratio": _ratio([r["error"] for r in bb if r["shifted"] and r["group"] in twinned],
+                            [r["error"] for r in bb if not r["shifted"]]),
             "pairs": pairs,
         }
         cells = {}

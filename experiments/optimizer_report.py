@@ -81,7 +81,7 @@ def bbob_md(summary: Mapping) -> str:
     if rows:
         parts.append(f"\nERT / d (evaluations per dimension) to Delta f = "
                      f"{summary.get('ert_target', 0.1):.0e}, pooled over the functions of each "
-                     f"group (inf: no run hit it):\n")
+                     f"group (-: no run hit it):\n")
         parts.append(_table(["method", "d", *groups], rows))
     cb = summary.get("centre_bias", {})
     rows = [[f"`{o}`", _fmt(b.get("ratio")), ", ".join(f"{k}: {_fmt(x)}" for k, x in
@@ -90,7 +90,9 @@ def bbob_md(summary: Mapping) -> str:
     if rows:
         parts.append("\nCentre-bias ratio (Kudela 2022): median final error on the BBOB "
                      "instances / on their re-centred twins (optimum moved to the origin, same "
-                     "f_opt); > 10 flags a pull towards the origin:\n")
+                     "f_opt), all dimensions with twins pooled and per dimension (cdpm: the "
+                     "compensation problems, shifted / as they are); > 10 flags a pull towards "
+                     "the origin:\n")
         parts.append(_table(["method", "ratio", "per dimension"], rows))
     return "\n".join(parts)
 
