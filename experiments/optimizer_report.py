@@ -76,12 +76,17 @@ def bbob_md(summary: Mapping) -> str:
     er = summary.get("ert", {})
     groups = [g for g in ("separable", "moderate", "ill-conditioned", "multimodal",
                           "weakly structured")]
-    rows = [[f"`{o}`", d, *(_fmt(v[d].get(g)) for g in groups)]
+    def ert_cell(v, g):  # absent: not run; None (inf through JSON): never hit
+        if g not in v:
+            return "-"
+        return "inf" if v[g] is None else _fmt(v[g])
+
+    rows = [[f"`{o}`", d, *(ert_cell(v[d], g) for g in groups)]
             for o, v in er.items() for d in v]
     if rows:
         parts.append(f"\nERT / d (evaluations per dimension) to Delta f = "
                      f"{summary.get('ert_target', 0.1):.0e}, pooled over the functions of each "
-                     f"group (-: no run hit it):\n")
+                     f"group (inf: no run hit it; -: not run):\n")
         parts.append(_table(["method", "d", *groups], rows))
     cb = summary.get("centre_bias", {})
     rows = [[f"`{o}`", _fmt(b.get("ratio")), ", ".join(f"{k}: {_fmt(x)}" for k, x in
