@@ -56,7 +56,9 @@ def small_budget_options(optimizer: str, budget: int, d: int = 2) -> dict:
     before the first update; here every population method gets about a fifth of its budget per
     generation (at least 4), CMA-ES keeps pycma's 4 + 3 ln d, starts at the centre of the box
     (the previous target's result) with sigma0 = 0.25 of the box and gets its noise handling,
-    random search draws everything at once, BO proposes batches of 4 after a Sobol design of max(4, 2d).
+    random search draws everything at once, BO proposes batches of 4 after a Latin hypercube of
+    max(4, 2 d) points (4 restarts of the acquisition optimisation, 128 raw samples, 64 QMC
+    samples: about 2.3 s of CPU per target of 20 measurements).
     """
     pop = max(4, int(budget) // 5)
     if optimizer in ("issa", "ssa"):
