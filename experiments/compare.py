@@ -3,7 +3,7 @@
 Each cell (one method on one scenario, seed and trajectory) is pure and runs on a
 ``concurrent.futures`` executor (local processes by default, Dask on request); finished cells are
 cached under ``<out>/.cache/`` so an interrupted run resumes where it stopped. The optimiser
-benchmark (:mod:`experiments.optimizer_benchmark`, centred and shifted test functions) runs alongside as a
+benchmark (:mod:`experiments.optimizer_benchmark`, BBOB through ioh) runs alongside as a
 few more cached tasks. Outputs in ``--out`` (default ``results/``): ``results.csv`` (one row per
 cell), ``summary.json``, ``records.json`` (with the arrays), ``report.md``, PNG plots (none with
 ``--no-plots``) and ``manifest.json``. The outputs are one unit (:mod:`experiments.outputs`): the
@@ -94,14 +94,15 @@ def run_task(spec: Any) -> dict:
 
 
 def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int],
-                trajectories: Sequence[str], quick: bool) -> list:
+                trajectories: Sequence[str], quick: bool,
+                direct_budget: int = _methods.DIRECT_BUDGET) -> list:
     """The cell specs (:func:`experiments.cells.build_cells`, which knows the quick configuration
     of each method), ordered scenario > method > seed > trajectory, then the paper's cells."""
     from experiments import cells  # imports cdpm_env: only when cells are built, not for --help
 
     return list(cells.build_cells(methods=list(methods), scenarios=list(scenarios),
                                   seeds=list(seeds), trajectories=list(trajectories),
-                                  quick=quick))
+                                  quick=quick, direct_budget=direct_budget))
 
 
 def _seed(text: str, part: str) -> int:
@@ -196,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "--quick: QUICK_METHODS)")
     ap.add_argument("--trajectories", metavar="A,B", action="append",
                     help="trajectories of each cell (default: the configured ones)")
+    ap.add_argument("--direct-budget", type=int, default=_methods.DIRECT_BUDGET, metavar="N",
+                    help=f"rig measurements per target of the direct-* methods (e.g. "
+                         f"{', '.join(map(str, _methods.DIRECT_BUDGETS))}; default "
+                         f"{_methods.DIRECT_BUDGET})")
     ap.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                     help=f"output directory (default {DEFAULT_OUT}/)")
     ap.add_argument("--executor", default="process", metavar="KIND",
@@ -240,6 +245,7 @@ def resolve_config(args: argparse.Namespace) -> dict:
         trajectories = list(_methods.QUICK_TRAJECTORIES if quick else _methods.TRAJECTORIES)
     return {"quick": quick, "methods": methods, "scenarios": list(dict.fromkeys(scenarios)),
             "seeds": seeds, "trajectories": list(dict.fromkeys(trajectories)),
+            "direct_budget": int(args.direct_budget),
             "executor": args.executor, "workers": args.workers,
             "benchmark": not args.no_benchmark,
             "no_worker_timeout_s": float(getattr(args, "no_worker_timeout_s",
@@ -267,7 +273,8 @@ def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, prog
     this = importlib.import_module("experiments.compare")
     t0 = time.perf_counter()
     specs = build_cells(config["methods"], config["scenarios"], config["seeds"],
-                        config["trajectories"], config["quick"])
+                        config["trajectories"], config["quick"],
+                        config.get("direct_budget", _methods.DIRECT_BUDGET))
     tasks = this.benchmark_tasks(config["quick"]) if config.get("benchmark", True) else []
     cache = CellCache(cache_dir or out_dir / ".cache") if use_cache else None
     n_todo = len(specs) + len(tasks)
@@ -309,6 +316,10 @@ def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, prog
 def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        ap.error("--workers: expected >= 1")
+    if args.direct_budget < 1:
+        ap.error("--direct-budget: expected >= 1 measurement per target")
     try:
         config = resolve_config(args)
         out = check_out_dir(args.out)

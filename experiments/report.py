@@ -178,37 +178,6 @@ def benchmark_summary(bench: Mapping) -> dict:
     return dict(bench)
 
 
-def benchmark_md(bench: Mapping) -> str:
-    """Per optimiser x problem: median [IQR] error centred and shifted, and the centre-bias ratio."""
-    s = benchmark_summary(bench)
-    cells = s.get("cells", {})
-    bias = s.get("centre_bias", {})
-    rows = []
-    for opt, probs in cells.items():
-        groups: dict[str, dict] = {}
-        for pname, st in probs.items():
-            shifted = pname.endswith("-shifted")
-            g = pname[: -len("-shifted")] if shifted else pname
-            groups.setdefault(g, {})["shifted" if shifted else "centred"] = st
-        pairs = bias.get(opt, {}).get("pairs", {})
-        for g, d in groups.items():
-            c, sh = d.get("centred"), d.get("shifted")
-            rows.append([
-                f"`{opt}`", g,
-                f"{fmt_number(c['median'])} [{fmt_number(c.get('iqr'))}]" if c else "-",
-                f"{fmt_number(sh['median'])} [{fmt_number(sh.get('iqr'))}]" if sh else "-",
-                fmt_number(pairs.get(g)),
-            ])
-    text = md_table(["optimiser", "problem", "centred: median [IQR]", "shifted: median [IQR]",
-                     "centre-bias ratio"], rows)
-    overall = [[f"`{o}`", fmt_number(b.get("ratio"))] for o, b in bias.items()]
-    if overall:
-        text += "\nCentre-bias ratio over all problems (median shifted error / median centred " \
-                "error; >> 1 flags a pull towards the origin):\n\n"
-        text += md_table(["optimiser", "ratio"], overall)
-    return text
-
-
 # ------------------------------------------------------------------------------------ plots
 
 
@@ -401,7 +370,7 @@ def _section(make_section: Callable, records, out_dir, plots: bool) -> str | Non
 
 def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[Path] = (),
               out_dir=None, benchmark: Mapping | None = None,
-              sections_md: Sequence[str] = ()) -> str:
+              sections_md: Sequence[str] = (), optimizer_md: str | None = None) -> str:
     """The Markdown report text."""
     parts = ["# cdpm-env: comparison of compensation methods\n"]
     cfg = summary.get("config")
@@ -421,9 +390,8 @@ def report_md(records: Sequence[Mapping], summary: Mapping, *, plots: Sequence[P
         parts.append(f"### Paired Wilcoxon signed-rank tests (AT_p, trajectory "
                      f"`{ss['main_trajectory']}`, paired by seed)\n\n" + wilcoxon_md(ss["wilcoxon"]))
     parts += [md.strip() + "\n" for md in sections_md if md]
-    if benchmark is not None:
-        parts.append("## Optimiser benchmark (centred and shifted+rotated test functions)\n\n"
-                     + benchmark_md(benchmark))
+    if optimizer_md:
+        parts.append(optimizer_md.strip() + "\n")
     if plots:
         base = Path(out_dir) if out_dir is not None else None
         parts.append("## Plots\n\n" + "\n".join(
@@ -446,14 +414,17 @@ def write_all(records: Sequence[Mapping], out_dir, *, config: Mapping | None = N
 
     records = list(records)
     summary = build_summary(records, config=config, benchmark=benchmark)
+    from experiments.optimizer_report import optimizer_section
+
     with staged_output(out_dir) as stage:
         write_results_csv(records, stage / "results.csv")
         write_json(records, stage / "records.json")
         write_json(summary, stage / "summary.json")
         files = make_plots(records, stage, summary) if plots else []
         sections_md = [_section(make, records, stage, plots) for make in sections]
+        optimizer_md, _ = optimizer_section(records, benchmark, stage, plots)
         text = report_md(records, summary, plots=files, out_dir=stage, benchmark=benchmark,
-                         sections_md=sections_md)
+                         sections_md=sections_md, optimizer_md=optimizer_md)
         text += ("\n_The files of this directory are one run's; `manifest.json` holds their "
                  "sha256 (`experiments.outputs.verify_outputs`)._\n")
         atomic_write(stage / "report.md", text)

@@ -330,14 +330,21 @@ class Rig:
         return validation.inside_hull(self._hull, P)
 
     @_in_simulation
-    def execute(self, commands_mm: Any, *, measure: bool = True) -> RigResult:
+    def execute(self, commands_mm: Any, *, measure: Any = True) -> RigResult:
         """Execute drive-length commands ``(n, m)`` in order and (by default) measure each pose.
 
-        Every row counts as one measurement when ``measure`` is True."""
+        ``measure``: True (every row), False (none), or an ``(n,)`` bool mask of the rows to
+        measure (the others are moves only, e.g. approaching a pose from a given side). Every
+        measured row counts as one measurement; unmeasured rows have NaN ``measured_mm``."""
         c = self._validate(commands_mm)
         n = c.shape[0]
         creep = None
         sag = None
+        mask = np.asarray(measure)
+        if mask.dtype != np.bool_ or mask.shape not in ((), (n,)):
+            raise ValueError(f"measure must be a bool or a bool mask of shape ({n},), got "
+                             f"{mask.dtype} of shape {mask.shape}")
+        mask = np.broadcast_to(mask, (n,))
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
@@ -372,12 +379,14 @@ class Rig:
             self._creep = creep
         if n:
             self.clock_s = float(times[-1])
-        if measure:
+        measured = np.full((n, 2), np.nan)
+        detected = np.zeros(n, dtype=bool)
+        k = int(mask.sum())
+        if k == n:  # the whole batch: the noise stream as before masks existed
             measured, detected = self._measure(P)
-            self.measurements += n
-        else:
-            measured = np.full((n, 2), np.nan)
-            detected = np.zeros(n, dtype=bool)
+        elif k:
+            measured[mask], detected[mask] = self._measure(P[mask])
+        self.measurements += k
         return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times,
                          sag)
 
