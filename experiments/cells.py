@@ -21,6 +21,7 @@ from cdpm_env.compensation.layers import GeometricCompensation, GridIDWCompensat
 from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task import metrics
+from cdpm_env.compensation.reports import layer_reports
 from experiments.cache import source_hash
 from experiments.methods import (
     PAPER_BUDGET,
@@ -89,9 +90,34 @@ def build_env(spec: CellSpec):
         from cdpm_env.compensation.elastostatic_layer import ElastostaticCompensation
 
         layered = ElastostaticCompensation(env, n_points=spec.best_points)
-    if method.grid_mm is not None:
-        layered = GridIDWCompensation(layered, grid_mm=method.grid_mm)
+    elif method.base == "ilc":
+        from cdpm_env.compensation.ilc import DEFAULT_RUNS, ILCCompensation
+
+        layered = ILCCompensation(env, DEFAULT_RUNS)
+    for prefix, param in method.layers:
+        layered = LAYER_BUILDERS[prefix](layered, param, spec)
     return env, layered
+
+
+def _gp_layer(layered, param, spec):
+    from cdpm_env.compensation.gp_residual import DEFAULT_ACTIVE_BUDGET, GPResidualCompensation
+
+    budget = DEFAULT_ACTIVE_BUDGET if param is None else int(param)
+    return GPResidualCompensation(layered, budget, eval_runs=spec.n_runs, seed=spec.seed)
+
+
+def _ilc_layer(layered, param, spec):
+    from cdpm_env.compensation.ilc import DEFAULT_RUNS, ILCCompensation
+
+    return ILCCompensation(layered, DEFAULT_RUNS if param is None else int(param))
+
+
+#: how each layer of the method registry (experiments.methods.LAYERS) is built on the chain
+LAYER_BUILDERS = {
+    "idw": lambda layered, param, spec: GridIDWCompensation(layered, grid_mm=param),
+    "gp": _gp_layer,
+    "ilc": _ilc_layer,
+}
 
 
 def _evaluations(layered) -> int:
@@ -189,6 +215,7 @@ def run_cell(spec: CellSpec) -> dict:
         "errors_xy_mm": errors.tolist(),
         "tensions_N": tensions.tolist(),
     }
+    record.update(layer_reports(layered))
     history = _first_layer_history(layered)
     if history is not None:
         record["history"] = history

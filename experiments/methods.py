@@ -11,6 +11,7 @@ Kinds of base method:
 - ``identification``: a compensator that identifies a model from rig measurements and inverts it;
 - ``optimiser``: identification as ``geometric``, then a per-point correction found by a black-box
   optimiser of :mod:`optimizers` (budget: objective evaluations per target);
+- ``learning``: learns the repeated trajectory itself from runs of it (iterative learning control);
 - ``agent``: a Stable-Baselines3 agent of :mod:`cdpm_env.agents` trained on the rig (budget: env
   steps, each a rig measurement).
 """
@@ -80,12 +81,23 @@ _BASES = (
     BaseMethod("best", "identification", "the project's strongest pipeline: elastostatic "
                "identification (stretch, gravity, pretension, friction direction) from planned "
                "measurements, direction-aware compensation", 40, "planned poses"),
+    BaseMethod("ilc", "learning", "iterative learning control of the repeated trajectory from the "
+               "nominal command: 3 runs, every point measured, u += L e / k with L the design's "
+               "cable-length Jacobian (cdpm_env.compensation.ilc)", 3, "trajectory runs"),
 )
 REGISTRY: dict[str, BaseMethod] = {m.name: m for m in _BASES}
 LAYERS: dict[str, Layer] = {
     "idw": Layer("idw", "grid-IDW in cable-length space (Eq. 26-29) on a G mm grid (G = 40, 20, 10 "
                  "as in Section 4.4); the grid vertices are measured with the commands below it",
                  "grid size G in mm"),
+    "gp": Layer("gp", "Gaussian-process residual of the method below over the workspace, from its "
+                "calibration residuals plus active measurements along the trajectory where the "
+                "predicted std is largest, until the predicted 95 % AT_p bound is <= 0.3 mm; "
+                "with a chi-square self-check (cdpm_env.compensation.gp_residual)",
+                "at most N active measurements (default 20)"),
+    "ilc": Layer("ilc", "iterative learning control: N runs of the trajectory, every point "
+                 "measured, feed-forward u += L e with L the identified Jacobian "
+                 "(cdpm_env.compensation.ilc)", "N runs (default 3)"),
 }
 assert {m.name for m in _BASES if m.kind == "optimiser"} == set(optimizers.available())
 
@@ -158,6 +170,8 @@ def parse_method(name: str) -> MethodSpec:
         if not m or m.group("prefix") not in LAYERS:
             raise _unknown(name)
         param = float(m.group("param")) if m.group("param") is not None else None
+        if m.group("prefix") in ("gp", "ilc") and param is not None and param != int(param):
+            raise ValueError(f"method {name!r}: +{m.group('prefix')} takes a whole number")
         if m.group("prefix") == "idw" and (param is None or param <= 0):
             raise ValueError(f"method {name!r}: the grid size must be > 0")
         layers.append((m.group("prefix"), param))

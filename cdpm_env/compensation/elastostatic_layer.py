@@ -159,7 +159,19 @@ class ElastostaticCompensation(CommandLayer):
         )
         self.model = self.identification.model
         self._home = np.array(rig.home_command_mm)
+        self._calibration = (np.array(plan.commands_mm), np.array(res.measured_mm))
         self._cache = {}
+
+    def residual_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """What the identified model leaves at the calibration poses: the model's predicted
+        positions (n, 2) of the executed commands and measured - predicted (n, 2), sensor
+        dropouts (NaN rows) left out. For a residual layer on top (``+gp``)."""
+        if self.model is None:
+            raise RuntimeError("ElastostaticCompensation: call reset() first (it calibrates)")
+        commands, measured = self._calibration
+        predicted = self.model.predict(commands, PlayState.at(self._home))
+        ok = np.all(np.isfinite(measured), axis=1)
+        return predicted[ok], (measured - predicted)[ok]
 
     def command_for(self, points_mm: np.ndarray) -> np.ndarray:
         if self.model is None:

@@ -62,7 +62,13 @@ from cdpm_env.model.friction import PlayState, play_operator_with_derivative
 from cdpm_env.model.mechanism import Mechanism
 from cdpm_env.model.statics import solve_equilibrium
 
-GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common")
+GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common",
+          "drive_scale")
+#: the wider model of the model selection: the default plus the drive scale errors
+WIDE_FIT = ("anchors", "zero_length", "EA", "friction", "drive_scale")
+LOSSES = ("linear", "huber", "soft_l1", "cauchy")
+#: robust losses act on whitened residuals: a residual beyond this many sigma is down-weighted
+ROBUST_F_SCALE = 3.0
 DEFAULT_FIT = ("anchors", "zero_length", "EA", "friction")
 DEFAULT_MIN_TENSION_N = 5.0
 #: singular value (noise sigmas per prior sigma) below which the data are weaker than the prior
@@ -96,6 +102,11 @@ class ElastostaticModel:
     EA_N : (m,) cable stiffness.
     friction_half_width_mm : (m,) play half width b_i >= 0.
     pulley_radius_mm : fixed, known pulley radius.
+    drive_scale : (m,) relative length-scale error s_i of each drive (a drum-radius error, the
+        cosine error of a misaligned guide, an encoder scale error): the drive moves the cable
+        by (1 + s_i) times the commanded change from the home command, c' = c_h + (1 + s)(c - c_h),
+        and the play operator and the cable see c'. Not part of ``theta`` (default 0: exactly
+        the model without it).
     """
 
     mechanism: Mechanism
@@ -104,6 +115,7 @@ class ElastostaticModel:
     EA_N: np.ndarray
     friction_half_width_mm: np.ndarray
     pulley_radius_mm: float = 0.0
+    drive_scale: np.ndarray = 0.0
 
     def __post_init__(self) -> None:
         m = self.mechanism.m
@@ -112,6 +124,7 @@ class ElastostaticModel:
             "zero_length_mm": (m,),
             "EA_N": (m,),
             "friction_half_width_mm": (m,),
+            "drive_scale": (m,),
         }
         for k, shape in shapes.items():
             a = np.array(np.broadcast_to(np.asarray(getattr(self, k), dtype=np.float64), shape))
@@ -123,6 +136,8 @@ class ElastostaticModel:
             raise ValueError("EA_N must be > 0")
         if np.any(self.friction_half_width_mm < 0):
             raise ValueError("friction_half_width_mm must be >= 0")
+        if np.any(np.abs(self.drive_scale) >= 0.5):
+            raise ValueError("drive_scale must be in (-0.5, 0.5)")
         r = float(self.pulley_radius_mm)
         if not np.isfinite(r) or r < 0:
             raise ValueError(f"pulley_radius_mm must be finite and >= 0, got {r}")
@@ -181,7 +196,24 @@ class ElastostaticModel:
             th[3 * m : 4 * m],
             th[4 * m :],
             self.pulley_radius_mm,
+            self.drive_scale,
         )
+
+    def with_drive_scale(self, drive_scale) -> ElastostaticModel:
+        """The same model with another drive scale error (m,)."""
+        return ElastostaticModel(self.mechanism, self.anchors_mm, self.zero_length_mm, self.EA_N,
+                                 self.friction_half_width_mm, self.pulley_radius_mm, drive_scale)
+
+    @property
+    def has_drive_scale(self) -> bool:
+        return bool(np.any(self.drive_scale != 0.0))
+
+    def drive_commands(self, commands: np.ndarray) -> np.ndarray:
+        """What the drives really do, c' = c_h + (1 + s)(c - c_h) (c itself when s = 0)."""
+        if not self.has_drive_scale:
+            return commands
+        ch = self.mechanism.home_command_mm
+        return ch + (1.0 + self.drive_scale) * (commands - ch)
 
     def home_state(self) -> PlayState:
         return home_state(self.mechanism)
@@ -200,10 +232,34 @@ class ElastostaticModel:
     # -- forward --------------------------------------------------------------------------------
     def free_lengths(self, commands, start_state: PlayState | None = None):
         """``l0 = c + dl + delta`` (n, m), d delta / d b (n, m) and the end state."""
-        c = self._commands(commands)
+        c = self.drive_commands(self._commands(commands))
         state = self.home_state() if start_state is None else start_state
         delta, D, end = play_operator_with_derivative(c, self.friction_half_width_mm, state)
         return c + self.zero_length_mm + delta, D, end
+
+    def drive_scale_sensitivity(self, commands, start_state: PlayState | None = None):
+        """Positions (n, 2), dP/dtheta (n, 2, 5m) and dP/ds (n, 2, m) w.r.t. the drive scales.
+
+        dl0_i/ds_i is the derivative of the play output g = c' + delta along the sequence:
+        g_k = clip(g_{k-1}, c'_k - b, c'_k + b), so dg_k/ds = dc'_k/ds = c_k - c_h where the
+        pulley slid (clipped) and dg_{k-1}/ds where it stuck; dP/dl0 = dP/d dl."""
+        c = self._commands(commands)
+        state = self.home_state() if start_state is None else start_state
+        l0, D, _ = self.free_lengths(c, state)
+        P, J = self.sensitivity_at(l0, D)
+        cp = self.drive_commands(c)
+        b = self.friction_half_width_mm
+        dc = c - self.mechanism.home_command_mm
+        g = state.last_command_mm + state.delta_mm
+        dg = np.zeros(self.m)
+        dl0 = np.empty_like(c)
+        for k in range(c.shape[0]):
+            slid = (g < cp[k] - b) | (g > cp[k] + b)
+            dg = np.where(slid, dc[k], dg)
+            g = np.minimum(np.maximum(g, cp[k] - b), cp[k] + b)
+            dl0[k] = dg
+        m = self.m
+        return P, J, J[:, :, 2 * m : 3 * m] * dl0[:, None, :]
 
     def equilibrium(self, commands, start_state: PlayState | None = None, P0=None):
         """The :class:`cdpm_env.model.statics.Equilibrium` of each command, in execution order."""
@@ -317,8 +373,12 @@ class ElastostaticModel:
         lam, _, _ = cable_geometry(PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm), P)
         l0 = lam / (1.0 + T / self.EA_N)
         s = l0 - self.zero_length_mm
-        return invert_play(s, self.friction_half_width_mm,
-                           self.home_state() if start_state is None else start_state)
+        cp = invert_play(s, self.friction_half_width_mm,
+                         self.home_state() if start_state is None else start_state)
+        if not self.has_drive_scale:
+            return cp
+        ch = self.mechanism.home_command_mm
+        return ch + (cp - ch) / (1.0 + self.drive_scale)
 
 
 def invert_play(effective_mm: np.ndarray, half_width: np.ndarray, state: PlayState) -> np.ndarray:
@@ -384,6 +444,8 @@ class ElastostaticPrior:
     EA_rel_sigma: float = 0.2
     friction_mean_mm: float = 0.3
     friction_sigma_mm: float = 0.5
+    #: drive scale errors s ~ N(0, 1 %): a guide 8 degrees out of line, or a drum radius 1 % off
+    drive_scale_sigma: float = 0.01
 
     def mean_model(self, mechanism: Mechanism, pulley_radius_mm: float = 0.0) -> ElastostaticModel:
         return ElastostaticModel.nominal(mechanism, pulley_radius_mm, self.friction_mean_mm)
@@ -420,6 +482,7 @@ class ParameterMap:
     G: np.ndarray  # (5m, k)
     names: tuple  # k names of x
     groups: tuple  # k group names
+    S: np.ndarray | None = None  # (m, k): x -> drive scale errors (None: not fitted)
 
     @classmethod
     def build(cls, m: int, fit) -> ParameterMap:
@@ -457,7 +520,25 @@ class ParameterMap:
                 names.append(f"{label}_common")
                 groups.append(grp + "_common")
         G = np.array(cols).T if cols else np.zeros((5 * m, 0))
-        return cls(fit, G, tuple(names), tuple(groups))
+        S = None
+        if "drive_scale" in fit:
+            k0 = G.shape[1]
+            G = np.hstack([G, np.zeros((5 * m, m))])
+            S = np.hstack([np.zeros((m, k0)), np.eye(m)])
+            names += [f"s{i + 1}" for i in range(m)]
+            groups += ["drive_scale"] * m
+        return cls(fit, G, tuple(names), tuple(groups), S)
+
+    def x_of_drive_scale(self, drive_scale) -> np.ndarray:
+        """The fitted coordinates' share of a drive scale vector (m,) (0 if not fitted)."""
+        if self.S is None:
+            return np.zeros(self.G.shape[1])
+        return self.S.T @ np.asarray(drive_scale, dtype=np.float64)
+
+    def drive_scale_of(self, x, base_drive_scale) -> np.ndarray:
+        if self.S is None:
+            return np.asarray(base_drive_scale, dtype=np.float64)
+        return self.S @ x
 
     def base(self, theta_fixed: np.ndarray) -> np.ndarray:
         """theta with the fitted entries zeroed (the fixed part)."""
@@ -504,13 +585,34 @@ class ElastostaticIdentification:
     fit: tuple
     noise_sigma_mm: float
     parameter_map: ParameterMap = field(repr=False)
+    #: whitened data chi-square sum ((measured - predicted) / sigma)^2 and the rows it is over
+    chi2: float = float("nan")
+    n_dropped: int = 0
+    loss: str = "linear"
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self.names)
+
+    @property
+    def bic(self) -> float:
+        """Bayesian information criterion chi^2 + k ln(2N) of the data rows (Schwarz 1978)."""
+        return float(self.chi2 + self.n_parameters * np.log(2 * self.n_measurements))
 
     def prediction_std(self, commands, start_state: PlayState | None = None) -> np.ndarray:
         """Radial standard deviation (n,) mm of the predicted positions of ``commands``."""
-        _, J = self.model.sensitivity(commands, start_state)
-        Jx = J @ self.parameter_map.G
+        Jx = _fitted_jacobian(self.model, self.parameter_map, commands, start_state)[1]
         C = np.einsum("nik,kl,njl->nij", Jx, self.covariance, Jx)
         return np.sqrt(np.maximum(C[:, 0, 0] + C[:, 1, 1], 0.0))
+
+
+def _fitted_jacobian(model: ElastostaticModel, pmap: ParameterMap, commands, start_state):
+    """Positions (n, 2) and dP/dx (n, 2, k) w.r.t. the fitted coordinates."""
+    if pmap.S is None:
+        P, J = model.sensitivity(commands, start_state)
+        return P, J @ pmap.G
+    P, J, Js = model.drive_scale_sensitivity(commands, start_state)
+    return P, J @ pmap.G + Js @ pmap.S
 
 
 def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism,
@@ -531,7 +633,7 @@ def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism
             normal = -uy * v[jx] + ux * v[jy]
             terms.append((along, i, "exit point along its cable"))
             terms.append((normal, i, "exit point normal to its cable"))
-    labels = {"dl": "zero length", "EA": "EA", "b": "friction"}
+    labels = {"dl": "zero length", "EA": "EA", "b": "friction", "s": "drive scale"}
     for j, nm in enumerate(names):
         if nm.startswith("a"):
             continue
@@ -555,6 +657,97 @@ def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism
     )
 
 
+def _validated_data(mechanism: Mechanism, commands, measured, noise_sigma_mm):
+    """Commands (N, m), measured (N, 2) and the mask of usable rows (sensor dropouts: a row of
+    NaN in ``measured`` is dropped from the residuals, its command still executed in order)."""
+    c = np.asarray(commands, dtype=np.float64)
+    y = np.asarray(measured, dtype=np.float64)
+    m = mechanism.m
+    if c.ndim != 2 or c.shape[1] != m:
+        raise ValueError(f"commands must have shape (N, {m}), got {c.shape}")
+    if y.shape != (c.shape[0], 2):
+        raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
+    if not np.all(np.isfinite(c)):
+        row = int(np.argwhere(~np.isfinite(c))[0, 0])
+        raise ValueError(f"commands row {row} is not finite")
+    nan_rows = np.all(np.isnan(y), axis=1)
+    bad = ~nan_rows & ~np.all(np.isfinite(y), axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"measured row {row} is not finite (a dropout is a row of NaN)")
+    if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
+        raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
+    return c, y, ~nan_rows
+
+
+class _Coordinates:
+    """The internal coordinates xi of the fit and the map to natural units x.
+
+    EA as a log-compliance eta = ln(EA_nom / EA) (the stretch T l0 / EA is linear in the
+    compliance and EA stays positive), the friction half width as b = |xi| (b >= 0 without
+    bounds), everything else as is; unbounded Levenberg-Marquardt. (Fitted in EA itself with a
+    bounded trust-region method, the problem stalled in local minima at low EA on draws with
+    +-20 % EA.) Prior, covariance and report are in natural units."""
+
+    def __init__(self, pmap: ParameterMap, ea_nom: float, x_sigma: np.ndarray):
+        self.ea = np.array([grp.startswith("EA") for grp in pmap.groups], dtype=bool)
+        self.fr = np.array([grp.startswith("friction") for grp in pmap.groups], dtype=bool)
+        self.ea_nom = float(ea_nom)
+        self.scale = np.where(self.ea, x_sigma / self.ea_nom, x_sigma)
+
+    def nat(self, xi):
+        ea, fr = self.ea, self.fr
+        return np.where(ea, self.ea_nom * np.exp(-np.where(ea, xi, 0.0)),
+                        np.where(fr, np.abs(xi), xi))
+
+    def dnat(self, xi):
+        ea, fr = self.ea, self.fr
+        return np.where(ea, -self.ea_nom * np.exp(-np.where(ea, xi, 0.0)),
+                        np.where(fr, np.where(xi < 0, -1.0, 1.0), 1.0))
+
+    def xi_of(self, x):
+        return np.where(self.ea, np.log(self.ea_nom / np.where(self.ea, np.maximum(x, 1e-9), 1.0)), x)
+
+
+def _solve(resid, jac, coords: _Coordinates, xi0, shifts, loss, max_nfev):
+    """Least squares from each start xi0 (+ a common log-compliance shift); the lowest cost
+    wins. A robust ``loss`` (scipy's trust-region reflective, which supports it) then restarts
+    from the least-squares solution."""
+    sol, nfev = None, 0
+    f = lambda xi: resid(coords.nat(xi))  # noqa: E731
+    fj = lambda xi: jac(coords.nat(xi)) * coords.dnat(xi)[None, :]  # noqa: E731
+    for shift in shifts:
+        cand = least_squares(f, np.where(coords.ea, xi0 + shift, xi0), jac=fj,
+                             x_scale=coords.scale, method="lm", ftol=1e-15, xtol=1e-15,
+                             gtol=1e-15, max_nfev=max_nfev)
+        nfev += int(cand.nfev)
+        if sol is None or cand.cost < sol.cost - 1e-12 * max(1.0, sol.cost):
+            sol = cand
+    if loss != "linear":
+        sol = least_squares(f, sol.x, jac=fj, x_scale=coords.scale, method="trf", loss=loss,
+                            f_scale=ROBUST_F_SCALE, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+                            max_nfev=max_nfev)
+        nfev += int(sol.nfev)
+    return sol, nfev
+
+
+def _identifiability(Jdata, x_sigma, pmap, mechanism, weak_threshold):
+    """Singular values of the whitened data Jacobian in prior-scaled coordinates, the condition
+    number and the named weak combinations."""
+    k = Jdata.shape[1]
+    Js = Jdata * x_sigma[None, :]
+    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    if sv.shape[0] < k:
+        sv = np.concatenate([sv, np.zeros(k - sv.shape[0])])
+        Vt = np.vstack([Vt, np.zeros((k - Vt.shape[0], k))])
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    weak = tuple(
+        f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
+        for j in range(k) if sv[j] < weak_threshold
+    )
+    return sv, cond, weak
+
+
 def identify_elastostatic(
     mechanism: Mechanism,
     commands,
@@ -568,6 +761,8 @@ def identify_elastostatic(
     initial: ElastostaticModel | None = None,
     max_nfev: int = 200,
     weak_threshold: float = WEAK_THRESHOLD,
+    loss: str = "linear",
+    multistart: bool = True,
 ) -> ElastostaticIdentification:
     """Identify the elastostatic model from measured positions of commands executed in order.
 
@@ -575,128 +770,88 @@ def identify_elastostatic(
     ----------
     mechanism : the nominal mechanism.
     commands : (N, m) drive lengths in execution order, from ``start_state`` (default home).
-    measured : (N, 2) measured positions, mm.
+    measured : (N, 2) measured positions, mm; a row of NaN is a sensor dropout (no detection):
+        left out of the fit (its command still moves the rig), counted in ``n_dropped``.
     prior : ``"default"`` (:class:`ElastostaticPrior`), an :class:`ElastostaticPrior`, or None (no
         prior rows: plain least squares, e.g. for noise-free data).
     fit : groups to fit, from ``GROUPS``; the others stay at the prior mean (or ``initial``).
     noise_sigma_mm : measurement noise per axis (whitening).
     pulley_radius_mm : fixed, known pulley radius.
     initial : start (and fixed values) of the fit; default the prior mean model.
+    loss : ``"linear"`` (least squares) or a robust loss of ``scipy.optimize.least_squares``
+        (``"huber"``, ``"soft_l1"``, ``"cauchy"``) against sensor outliers, on the whitened rows
+        with the scale ``ROBUST_F_SCALE`` sigma.
+    multistart : start from several common EA scales (``STIFFNESS_STARTS``); False: one start.
     """
-    c = np.asarray(commands, dtype=np.float64)
-    y = np.asarray(measured, dtype=np.float64)
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    c, y, valid = _validated_data(mechanism, commands, measured, noise_sigma_mm)
     m = mechanism.m
-    if c.ndim != 2 or c.shape[1] != m:
-        raise ValueError(f"commands must have shape (N, {m}), got {c.shape}")
-    if y.shape != (c.shape[0], 2):
-        raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
-    for name, a in (("commands", c), ("measured", y)):
-        if not np.all(np.isfinite(a)):
-            row = int(np.argwhere(~np.isfinite(a))[0, 0])
-            raise ValueError(f"{name} row {row} is not finite")
-    if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
-        raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
     pri, use_prior = _resolve_prior(prior)
     pmap = ParameterMap.build(m, fit)
     k = pmap.G.shape[1]
-    N = c.shape[0]
+    N = int(valid.sum())
     if not use_prior and 2 * N < k:
         raise ValueError(f"{N} measurements cannot identify {k} parameters without a prior")
     state = home_state(mechanism) if start_state is None else start_state
     mean_model = pri.mean_model(mechanism, pulley_radius_mm)
     start_model = mean_model if initial is None else initial
-    theta_prior = mean_model.theta
-    sig_theta = pri.sigma_theta(mechanism)
-    x_prior = pmap.x_of(theta_prior)
-    x_sigma = pmap.x_of(sig_theta)
+    x_prior = pmap.x_of(mean_model.theta)
+    x_sigma = pmap.x_of(pri.sigma_theta(mechanism)) + pmap.x_of_drive_scale(
+        np.full(m, pri.drive_scale_sigma))
     base = pmap.base(start_model.theta)
-    x0 = pmap.x_of(start_model.theta)
+    x0 = pmap.x_of(start_model.theta) + pmap.x_of_drive_scale(start_model.drive_scale)
     G = pmap.G
-
-    # Internal coordinates xi: the stiffness as a log-compliance eta = ln(EA_nom / EA) (the
-    # stretch T l0 / EA is linear in the compliance and EA stays positive), the friction half
-    # width as b = |xi| (b >= 0 without bounds), everything else as is; unbounded
-    # Levenberg-Marquardt. (Fitted in EA itself with a bounded trust-region method, the problem
-    # stalled in local minima at low EA on draws with +-20 % EA.) Prior, covariance and
-    # report are in natural units.
-    ea = np.array([grp.startswith("EA") for grp in pmap.groups])
-    fr = np.array([grp.startswith("friction") for grp in pmap.groups])
-    ea_nom = float(mechanism.cable_EA_N)
-
-    def nat(xi):
-        return np.where(ea, ea_nom * np.exp(-np.where(ea, xi, 0.0)), np.where(fr, np.abs(xi), xi))
-
-    def dnat(xi):
-        return np.where(ea, -ea_nom * np.exp(-np.where(ea, xi, 0.0)),
-                        np.where(fr, np.where(xi < 0, -1.0, 1.0), 1.0))
-
-    xi0 = np.where(ea, np.log(ea_nom / np.where(ea, np.maximum(x0, 1e-9), 1.0)), x0)
-    xi_scale = np.where(ea, x_sigma / ea_nom, x_sigma)
-    template = start_model
+    coords = _Coordinates(pmap, mechanism.cable_EA_N, x_sigma)
+    yv = y[valid]
 
     def model_of(x):
-        return template.with_theta(base + G @ x)
+        th = template.with_theta(base + G @ x)
+        return th.with_drive_scale(pmap.drive_scale_of(x, start_model.drive_scale))
+
+    template = start_model
 
     def resid(x):
         P = model_of(x).predict(c, state)
-        r = ((y - P) / noise_sigma_mm).ravel()
+        r = ((yv - P[valid]) / noise_sigma_mm).ravel()
         if use_prior:
             r = np.concatenate([r, (x - x_prior) / x_sigma])
         return r
 
     def jac(x):
-        _, J = model_of(x).sensitivity(c, state)
-        Jd = -(J @ G).reshape(2 * N, k) / noise_sigma_mm
+        Jx = _fitted_jacobian(model_of(x), pmap, c, state)[1][valid]
+        Jd = -Jx.reshape(2 * N, k) / noise_sigma_mm
         if use_prior:
             Jd = np.vstack([Jd, np.diag(1.0 / x_sigma)])
         return Jd
 
     # The weakest direction is a common EA scale, along which the cost has a second basin at
     # low EA: start from several common stiffness scales and keep the lowest cost.
-    sol, nfev = None, 0
-    for shift in (STIFFNESS_STARTS if ea.any() else (0.0,)):
-        cand = least_squares(
-            lambda xi: resid(nat(xi)), np.where(ea, xi0 + shift, xi0),
-            jac=lambda xi: jac(nat(xi)) * dnat(xi)[None, :],
-            x_scale=xi_scale, method="lm", ftol=1e-15, xtol=1e-15, gtol=1e-15,
-            max_nfev=max_nfev,
-        )
-        nfev += int(cand.nfev)
-        if sol is None or cand.cost < sol.cost - 1e-12 * max(1.0, sol.cost):
-            sol = cand
-    x = nat(sol.x)
+    shifts = STIFFNESS_STARTS if (coords.ea.any() and multistart) else (0.0,)
+    sol, nfev = _solve(resid, jac, coords, coords.xi_of(x0), shifts, loss, max_nfev)
+    x = coords.nat(sol.x)
     model = model_of(x)
     Jw = jac(x)
-    Jdata = Jw[: 2 * N]
     # covariance of x: (J^T J)^-1 of the whitened problem
-    JtJ = Jw.T @ Jw
-    cov = np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True)
+    cov = np.linalg.pinv(Jw.T @ Jw, rcond=1e-14, hermitian=True)
     x_std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    # identifiability: whitened data Jacobian in prior-scaled coordinates
-    Js = Jdata * x_sigma[None, :]
-    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
-    if sv.shape[0] < k:
-        sv = np.concatenate([sv, np.zeros(k - sv.shape[0])])
-        Vt = np.vstack([Vt, np.zeros((k - Vt.shape[0], k))])
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    weak = tuple(
-        f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
-        for j in range(k) if sv[j] < weak_threshold
-    )
+    sv, cond, weak = _identifiability(Jw[: 2 * N], x_sigma, pmap, mechanism, weak_threshold)
     theta_std = np.abs(G) @ x_std
     std = {
         "anchors_mm": theta_std[: 2 * m].reshape(m, 2),
         "zero_length_mm": theta_std[2 * m : 3 * m],
         "EA_N": theta_std[3 * m : 4 * m],
         "friction_half_width_mm": theta_std[4 * m :],
+        "drive_scale": (np.abs(pmap.S) @ x_std) if pmap.S is not None else np.zeros(m),
     }
-    P = model.predict(c, state)
-    rms = float(np.sqrt(np.mean(np.sum((y - P) ** 2, axis=1))))
+    r = yv - model.predict(c, state)[valid]
+    rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if N else float("nan")
     return ElastostaticIdentification(
         model=model, names=pmap.names, x=x, x_std=x_std, covariance=cov, std=std,
         singular_values=sv, condition_number=cond, weak=weak, rms_residual_mm=rms,
         n_measurements=N, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
         noise_sigma_mm=float(noise_sigma_mm), parameter_map=pmap,
+        chi2=float(np.sum(r**2) / noise_sigma_mm**2), n_dropped=int(c.shape[0] - N), loss=loss,
     )
 
 
@@ -707,7 +862,9 @@ __all__ = [
     "ElastostaticIdentification",
     "ElastostaticModel",
     "ElastostaticPrior",
+    "LOSSES",
     "ParameterMap",
+    "WIDE_FIT",
     "describe_combination",
     "home_command",
     "home_state",

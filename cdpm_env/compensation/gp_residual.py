@@ -1,0 +1,338 @@
+"""A learned residual on top of any compensator: Gaussian-process regression of what it leaves.
+
+:class:`ResidualGP` regresses the 2-D position error e(x) = P(command(x)) - x of a compensator's
+command over the workspace (the target x as input), with a zero-mean GP prior (Rasmussen &
+Williams 2006, Ch. 2): k(x, x') = s^2 exp(-||x - x'||^2 / (2 l^2)), observation noise the camera's
+known variance sigma^2 (``alpha``), the hyperparameters s and l by maximum marginal likelihood
+(Eq. 5.8), the two axes sharing one kernel (scikit-learn's multi-output GaussianProcessRegressor).
+The posterior mean mu(x) (Eq. 2.25) and variance (Eq. 2.26) give the correction and its
+uncertainty.
+
+Why scikit-learn and not GPyTorch: the data are a few tens of 2-D points, where an exact
+Cholesky solve costs microseconds and scikit-learn's L-BFGS marginal-likelihood fit with restarts
+is deterministic for a given ``random_state`` and float64 throughout; GPyTorch's strengths
+(large n, GPU, variational and structured kernels) buy nothing here and it would bring torch's
+float32 defaults and its own global RNG into a layer that must be bit-for-bit reproducible.
+
+:class:`GPResidualCompensation` is the layer ``+gp``: on a new rig it
+
+1. takes the residuals the layer below already measured, if it offers them
+   (``residual_data()``: ``best``'s calibration poses, predicted by its identified model), so
+   the GP starts from the same measurements and only those;
+2. *active measurement* (:func:`next_pose`): while the predicted 95 % bound of AT_p along the
+   target trajectory (:func:`atp_bound_mm`) is above ``target_atp_mm`` and the budget is not
+   spent, measures the trajectory point whose predicted error std is largest, commanded with
+   the layer below's commands in trajectory context (the rig runs the trajectory from home up to
+   that point unmeasured, then one camera shot), and refits;
+3. *self-check*: the leave-one-out residuals of the GP's own data, standardised by their
+   predictive std, must be consistent with the noise (chi-square test, Rasmussen & Williams
+   Eq. 5.10-5.12); a failure is reported in ``self.report``, ``info["compensation_report"]`` and
+   a warning, never silently.
+
+Then ``command_for(x) = inner_command_for(x - mu(x))``: the layer below is asked for the target
+moved against the predicted error.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+from scipy.linalg import cho_solve
+from scipy.optimize import brentq
+from scipy.stats import chi2
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+from cdpm_env.compensation.layers import CommandLayer
+
+DEFAULT_ACTIVE_BUDGET = 20
+DEFAULT_TARGET_ATP_MM = 0.3
+DEFAULT_EVAL_RUNS = 10
+#: significance of the chi-square self-checks
+CHECK_ALPHA = 0.01
+MAP_HALF_MM = 260.0
+MAP_STEPS = 27
+
+
+def atp_bound_mm(std_mm, eval_sigma_mm: float = 0.0, level: float = 0.95) -> float:
+    """Predicted ``level`` quantile of AT_p = max_k ||e_k|| for independent isotropic Gaussian
+    errors e_k ~ N(0, v_k I_2), v_k = std_k^2 + eval_sigma^2 (radial std of one axis each).
+
+    ||e_k|| is Rayleigh: P(||e_k|| <= t) = 1 - exp(-t^2 / (2 v_k)), so
+    P(AT_p <= t) = prod_k (1 - exp(-t^2 / (2 v_k))), solved for t. Independence ignores the
+    posterior correlation between points, which only makes the maximum smaller: the bound is
+    conservative."""
+    s = np.asarray(std_mm, dtype=np.float64).ravel()
+    if s.size == 0 or not np.all(np.isfinite(s)) or np.any(s < 0):
+        raise ValueError("std_mm must be a non-empty array of finite values >= 0")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    v = s**2 + float(eval_sigma_mm) ** 2
+    if np.all(v == 0):
+        return 0.0
+    v = v[v > 0]
+
+    def excess(t):
+        return np.sum(np.log1p(-np.exp(-(t**2) / (2 * v)))) - np.log(level)
+
+    hi = float(np.sqrt(2 * v.max() * np.log(v.size / (1 - level))) * 2 + 1e-12)
+    return float(brentq(excess, 1e-12, hi, xtol=1e-12))
+
+
+def per_axis_std(radial_std_mm) -> np.ndarray:
+    """The per-axis std of an isotropic 2-D error from its radial std sqrt(E||e||^2)."""
+    return np.asarray(radial_std_mm, dtype=np.float64) / np.sqrt(2.0)
+
+
+@dataclass
+class ResidualGP:
+    """GP regression of 2-D residuals over the workspace (module docstring).
+
+    noise_sigma_mm : the camera's noise per axis (known specification, not fitted).
+    length_scale_mm, length_scale_bounds_mm : RBF length scale start and bounds.
+    amplitude_bounds_mm2 : bounds of the signal variance s^2.
+    n_restarts : marginal-likelihood restarts (drawn from ``seed``).
+    """
+
+    noise_sigma_mm: float
+    length_scale_mm: float = 150.0
+    length_scale_bounds_mm: tuple = (40.0, 3000.0)
+    amplitude_bounds_mm2: tuple = (1e-6, 1e2)
+    n_restarts: int = 2
+    seed: int = 0
+    gp: GaussianProcessRegressor | None = field(default=None, repr=False)
+    X_mm: np.ndarray | None = field(default=None, repr=False)
+    E_mm: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.noise_sigma_mm) and self.noise_sigma_mm > 0):
+            raise ValueError(f"noise_sigma_mm must be finite and > 0, got {self.noise_sigma_mm}")
+
+    def fit(self, X_mm, E_mm) -> ResidualGP:
+        X = np.asarray(X_mm, dtype=np.float64)
+        E = np.asarray(E_mm, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != 2 or E.shape != X.shape:
+            raise ValueError(f"X_mm and E_mm must both be (n, 2), got {X.shape} and {E.shape}")
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(E))):
+            row = int(np.flatnonzero(~(np.isfinite(X).all(1) & np.isfinite(E).all(1)))[0])
+            raise ValueError(f"GP data row {row + 1} is not finite")
+        start_amp = float(np.clip(np.mean(E**2), *self.amplitude_bounds_mm2))
+        kernel = ConstantKernel(start_amp, self.amplitude_bounds_mm2) * RBF(
+            self.length_scale_mm, self.length_scale_bounds_mm
+        )
+        self.gp = GaussianProcessRegressor(
+            kernel, alpha=self.noise_sigma_mm**2, normalize_y=False,
+            n_restarts_optimizer=self.n_restarts, random_state=int(self.seed),
+        )
+        self.gp.fit(X, E)
+        self.X_mm, self.E_mm = X, E
+        return self
+
+    @property
+    def fitted(self) -> bool:
+        return self.gp is not None
+
+    def predict(self, X_mm):
+        """Posterior mean (n, 2) mm and per-axis std (n,) mm of the latent error at X (no
+        observation noise). Before any data: mean 0 and the prior std of the start kernel."""
+        X = np.atleast_2d(np.asarray(X_mm, dtype=np.float64))
+        if self.gp is None:
+            return np.zeros_like(X), np.zeros(X.shape[0])
+        mean, std = self.gp.predict(X, return_std=True)
+        std = np.asarray(std)
+        if std.ndim == 2:  # multi-output: one kernel, the same std for both axes
+            std = std[:, 0]
+        return np.asarray(mean).reshape(-1, 2), std
+
+    @property
+    def hyperparameters(self) -> dict:
+        if self.gp is None:
+            return {}
+        k = self.gp.kernel_
+        return {"amplitude_mm": float(np.sqrt(k.k1.constant_value)),
+                "length_scale_mm": float(k.k2.length_scale)}
+
+    def loo_check(self, alpha: float = CHECK_ALPHA) -> dict:
+        """Leave-one-out self-check (Rasmussen & Williams Eq. 5.12): the residual of each datum
+        predicted from the others, r_i = [K^-1 y]_i / [K^-1]_ii, variance 1 / [K^-1]_ii
+        (observation noise included). sum r_i^2 / var_i ~ chi^2(2n) if the GP and the noise are
+        right; fails if above the 1 - alpha quantile."""
+        if self.gp is None or self.X_mm.shape[0] < 2:
+            return {"n": 0, "chi2": 0.0, "dof": 0, "p_value": 1.0, "passed": True}
+        Kinv = cho_solve((self.gp.L_, True), np.eye(self.X_mm.shape[0]))
+        d = np.diag(Kinv)
+        z2 = (self.gp.alpha_**2) / d[:, None]  # r_i^2 / var_i = alpha_i^2 / [K^-1]_ii
+        stat, dof = float(np.sum(z2)), 2 * self.X_mm.shape[0]
+        p = float(chi2.sf(stat, dof))
+        return {"n": int(self.X_mm.shape[0]), "chi2": stat, "dof": dof, "p_value": p,
+                "passed": bool(p >= alpha)}
+
+
+def next_pose(std_mm, exclude=None) -> int:
+    """Index of the trajectory point of largest predicted std (the first on ties); ``exclude``
+    (indices) are skipped. Raises ValueError if every point is excluded."""
+    s = np.array(std_mm, dtype=np.float64)
+    if exclude is not None and len(exclude):
+        s[np.asarray(list(exclude), dtype=np.int64)] = -np.inf
+    if not np.any(np.isfinite(s)):
+        raise ValueError("no trajectory point left to measure")
+    return int(np.argmax(s))
+
+
+def measure_in_context(rig, commands_mm: np.ndarray, k: int) -> np.ndarray:
+    """Run ``commands_mm`` (n, m) from a reset rig up to row k unmeasured, then measure row k
+    (one counted measurement, in the friction state the trajectory leaves there). Returns the
+    measured position (2,) (NaN on a sensor dropout)."""
+    rig.reset()
+    if k > 0:
+        rig.execute(commands_mm[:k], measure=False)
+    return np.asarray(rig.execute(commands_mm[k : k + 1]).measured_mm[0], dtype=np.float64)
+
+
+class GPResidualCompensation(CommandLayer):
+    """``+gp``: GP residual correction with active measurement and a self-check (module docstring).
+
+    Parameters
+    ----------
+    env : the env with the compensator to correct (any layer chain, or the bare env).
+    budget : at most this many active measurements (default 20).
+    target_atp_mm : stop when the predicted 95 % bound of AT_p is at most this (default 0.3 mm).
+    eval_runs : the number of runs whose mean position is scored (noise of the barycentre in the
+        bound: sigma / sqrt(eval_runs)).
+    noise_sigma_mm : camera noise per axis (default: the scenario's [sensor] specification).
+    use_inner_residuals : start from the layer below's calibration residuals when it offers them.
+    seed : seeds the GP's marginal-likelihood restarts.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        budget: int = DEFAULT_ACTIVE_BUDGET,
+        *,
+        target_atp_mm: float = DEFAULT_TARGET_ATP_MM,
+        eval_runs: int = DEFAULT_EVAL_RUNS,
+        noise_sigma_mm: float | None = None,
+        use_inner_residuals: bool = True,
+        seed: int = 0,
+    ) -> None:
+        super().__init__(env)
+        if int(budget) < 0:
+            raise ValueError(f"budget must be >= 0, got {budget}")
+        if not (np.isfinite(target_atp_mm) and target_atp_mm > 0):
+            raise ValueError(f"target_atp_mm must be finite and > 0, got {target_atp_mm}")
+        if int(eval_runs) < 1:
+            raise ValueError(f"eval_runs must be >= 1, got {eval_runs}")
+        self.budget = int(budget)
+        self.target_atp_mm = float(target_atp_mm)
+        self.eval_runs = int(eval_runs)
+        sigma = env.unwrapped.scenario.sensor.noise_sigma_mm if noise_sigma_mm is None else noise_sigma_mm
+        self.noise_sigma_mm = float(sigma) if sigma and sigma > 0 else 0.01
+        self.use_inner_residuals = bool(use_inner_residuals)
+        self.seed = int(seed)
+        self.gp = ResidualGP(self.noise_sigma_mm, seed=self.seed)
+        self.report: dict = {}
+        self._cache: dict = {}
+
+    # -- calibration ----------------------------------------------------------------------------
+    def _inner_residuals(self):
+        if not self.use_inner_residuals:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        try:
+            fn = self.env.get_wrapper_attr("residual_data")
+        except AttributeError:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        X, E = fn()
+        return np.asarray(X, dtype=np.float64), np.asarray(E, dtype=np.float64)
+
+    def bound_mm(self, std_mm) -> float:
+        return atp_bound_mm(std_mm, self.noise_sigma_mm / np.sqrt(self.eval_runs))
+
+    def calibrate(self, rig) -> None:
+        base = self.env.unwrapped
+        targets = np.asarray(base.targets_mm, dtype=np.float64)
+        commands = self.inner_command_for(targets)
+        X0, E0 = self._inner_residuals()
+        X, E = list(X0), list(E0)
+        history, picked, dropouts = [], [], 0
+        self.gp = ResidualGP(self.noise_sigma_mm, seed=self.seed)
+        spent = 0
+        while True:
+            if X:
+                self.gp.fit(np.array(X), np.array(E))
+            _, std = self.gp.predict(targets)
+            if not X:  # no data at all: the prior says nothing yet, measure the middle first
+                std = np.full(len(targets), np.inf)
+            bound = self.bound_mm(std) if np.all(np.isfinite(std)) else float("inf")
+            history.append({"measurements": spent, "predicted_atp_bound_mm": bound,
+                            "max_std_mm": float(np.max(std))})
+            if bound <= self.target_atp_mm or spent >= self.budget:
+                break
+            k = next_pose(np.where(np.isfinite(std), std, 1.0) if X else
+                          -np.abs(np.arange(len(targets)) - len(targets) // 2))
+            y = measure_in_context(rig, commands, k)
+            spent += 1
+            picked.append(k)
+            if not np.all(np.isfinite(y)):
+                dropouts += 1
+                continue
+            X.append(targets[k])
+            E.append(y - targets[k])
+        check = self.gp.loo_check()
+        self.report = {
+            "layer": "gp",
+            "inner_residuals": int(len(X0)),
+            "active_measurements": spent,
+            "dropouts": dropouts,
+            "picked": picked,
+            "history": history,
+            "hyperparameters": self.gp.hyperparameters,
+            "check": check,
+        }
+        if not check["passed"]:
+            msg = (f"+gp self-check failed: leave-one-out chi2 {check['chi2']:.1f} on "
+                   f"{check['dof']} dof (p = {check['p_value']:.2g}): the residual GP does not "
+                   "explain its measurements within the camera noise")
+            self.report["warning"] = msg
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        self._cache = {}
+
+    # -- commands -------------------------------------------------------------------------------
+    def correction_mm(self, points_mm) -> np.ndarray:
+        mean, _ = self.gp.predict(points_mm)
+        return mean
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        key = pts.tobytes()
+        if key not in self._cache:
+            self._cache[key] = self.inner_command_for(pts - self.correction_mm(pts))
+        return self._cache[key].copy()
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        info["compensation_report"] = self.report
+        return obs, info
+
+    def residual_map(self, half_mm: float = MAP_HALF_MM, steps: int = MAP_STEPS) -> dict:
+        """The posterior mean and std on a square grid, for the report's maps."""
+        xs = np.linspace(-half_mm, half_mm, steps)
+        XX, YY = np.meshgrid(xs, xs, indexing="xy")
+        mean, std = self.gp.predict(np.stack([XX.ravel(), YY.ravel()], axis=1))
+        return {"x_mm": xs.tolist(), "y_mm": xs.tolist(),
+                "mean_mm": mean.reshape(steps, steps, 2).tolist(),
+                "std_mm": std.reshape(steps, steps).tolist(),
+                "data_mm": self.gp.X_mm.tolist() if self.gp.X_mm is not None else []}
+
+
+__all__ = [
+    "DEFAULT_ACTIVE_BUDGET",
+    "DEFAULT_TARGET_ATP_MM",
+    "GPResidualCompensation",
+    "ResidualGP",
+    "atp_bound_mm",
+    "measure_in_context",
+    "next_pose",
+]

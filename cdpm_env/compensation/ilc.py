@@ -1,0 +1,107 @@
+"""Iterative learning control of a repeated trajectory, as a compensator layer (``ilc``, ``+ilc``).
+
+The textbook first choice of a control engineer for a repeated task (Arimoto et al. 1984;
+Bristow, Tharayil & Alleyne, IEEE Control Syst. Mag. 2006, Eq. 3 "P-type" with a plant-inverse
+learning filter): run the trajectory, measure every point, update the feed-forward
+
+    u_{k+1} = u_k + gamma_k L e_k,     e_k = x_target - x_measured,k,
+
+where L (n, m, 2) is the cable-length Jacobian dl/dP = -u_i^T of the identified exit points at
+each target (Eq. 3-5 of Li et al. 2023; the layer below's identified model if it has exit
+points, the design otherwise), mapped to drive lengths by the pretension rule. With L the plant's
+inverse Jacobian one step would remove the error, but each e_k carries the camera noise. The gain
+is therefore gamma_k = 1 while the run's error is above the noise (chi-square test of
+sum ||e||^2 / (sigma^2 (1 + gamma_{k-1}^2)) against chi^2(2n), level 1 %: after a step of gain
+gamma the error carries that step's noise gamma^2 sigma^2 besides the run's own), and 1 / (j + 1)
+on the j-th run at the noise level:
+there the feed-forward converges to the mean error of those runs (a stochastic-approximation
+ILC with decreasing gain, Saab, IEEE TAC 2001), and after J such runs the noise left in the
+correction has the per-axis std sigma / sqrt(J) - the noise floor.
+
+Measurements: every point of every run, ``runs x n``. The runs start from a reset rig (the home
+pose), as the scoring runs do, so the friction state along the trajectory repeats.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from scipy.stats import chi2
+
+from cdpm_env.compensation.layers import CommandLayer
+from cdpm_env.model import kinematics
+
+DEFAULT_RUNS = 3
+
+
+def learning_gain(anchors_mm, targets_mm) -> np.ndarray:
+    """L = dl/dP = -J (n, m, 2): geometric cable-length change per end-effector displacement."""
+    return -kinematics.jacobian(np.asarray(anchors_mm, dtype=np.float64),
+                                np.atleast_2d(np.asarray(targets_mm, dtype=np.float64)))
+
+
+class ILCCompensation(CommandLayer):
+    """ILC of the env's trajectory on top of the layer below (module docstring).
+
+    runs : trajectory runs, each measured at every point (default 3).
+    On targets other than the env's trajectory it answers with the layer below's commands
+    (what it learnt is for that trajectory only)."""
+
+    def __init__(self, env: gym.Env, runs: int = DEFAULT_RUNS, *,
+                 noise_sigma_mm: float | None = None) -> None:
+        super().__init__(env)
+        sigma = env.unwrapped.scenario.sensor.noise_sigma_mm if noise_sigma_mm is None else noise_sigma_mm
+        self.noise_sigma_mm = float(sigma) if sigma and sigma > 0 else 0.01
+        if int(runs) < 1:
+            raise ValueError(f"runs must be >= 1, got {runs}")
+        self.runs = int(runs)
+        self.feedforward_mm: np.ndarray | None = None
+        self.report: dict = {}
+
+    def _anchors_mm(self) -> np.ndarray:
+        try:
+            model = self.env.get_wrapper_attr("model")
+        except AttributeError:
+            model = None
+        a = getattr(model, "anchors_mm", None)
+        return np.asarray(self.env.unwrapped.mechanism.anchors_mm if a is None else a)
+
+    def calibrate(self, rig) -> None:
+        base = self.env.unwrapped
+        x = np.asarray(base.targets_mm, dtype=np.float64)
+        u0 = self.inner_command_for(x)
+        L = learning_gain(self._anchors_mm(), x)
+        mech = base.mechanism
+        u = u0.copy()
+        history, dropouts, at_noise, gain = [], 0, 0, 0.0
+        for k in range(self.runs):
+            rig.reset()
+            measured = rig.execute(u).measured_mm
+            ok = np.all(np.isfinite(measured), axis=1)
+            dropouts += int(np.sum(~ok))
+            e = np.where(ok[:, None], x - measured, 0.0)
+            history.append({"run": k + 1, "measurements": (k + 1) * len(x),
+                            "measured_atp_mm": float(np.max(np.hypot(*e[ok].T))) if ok.any()
+                            else float("nan")})
+            stat = float(np.sum(e[ok] ** 2) / (self.noise_sigma_mm**2 * (1.0 + gain**2)))
+            above = stat > chi2.ppf(0.99, 2 * max(int(ok.sum()), 1))
+            at_noise = 0 if above else at_noise + 1
+            gain = 1.0 if above else 1.0 / (at_noise + 1)
+            history[-1].update({"chi2": stat, "gain": gain})
+            u = u + gain * mech.command_from_geometric(np.einsum("nmi,ni->nm", L, e))
+        self.feedforward_mm = u - u0
+        self._targets = x.copy()
+        self.report = {"layer": "ilc", "runs": self.runs, "dropouts": dropouts,
+                       "history": history}
+
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        if self.feedforward_mm is None:
+            raise RuntimeError("ILCCompensation: call reset() first (it runs the trajectory)")
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        inner = self.inner_command_for(pts)
+        if pts.shape == self._targets.shape and np.array_equal(pts, self._targets):
+            return inner + self.feedforward_mm
+        return inner
+
+
+__all__ = ["DEFAULT_RUNS", "ILCCompensation", "learning_gain"]
