@@ -7,7 +7,11 @@
 2. resets the rig to the home pose and executes the planned poses' nominal commands in the
    planned order, measuring each (``n_points`` counted measurements, nothing else);
 3. identifies the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`:
-   exit points, zero lengths, EA, friction play of every cable, with the default prior).
+   exit points, zero lengths, EA, friction play of every cable, with the default prior); with
+   ``model_selection=True`` (default) it also fits the wider model with the drive scale errors
+   and keeps the one of least BIC, then runs the held-out chi-square self-check
+   (:func:`cdpm_env.identify.heldout.select_model`). A failed check is reported in
+   ``self.report``, ``info["compensation_report"]`` and a ``RuntimeWarning``: never silently.
 
 ``command_for(points)`` then returns the model's direction-aware commands for the points *in the
 order given*, starting from the rig's home state (delta = 0 at ``rig.home_command_mm``, which is
@@ -17,6 +21,8 @@ executed in that order from a reset rig - exactly what the env does after ``rese
 """
 
 from __future__ import annotations
+
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -28,6 +34,7 @@ from cdpm_env.identify.elastostatic import (
     ElastostaticModel,
     identify_elastostatic,
 )
+from cdpm_env.identify.heldout import CANDIDATES, select_model
 from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_measurements
 from cdpm_env.model.friction import PlayState
 
@@ -97,6 +104,8 @@ class ElastostaticCompensation(CommandLayer):
         noise_sigma_mm: float | None = None,
         pulley_radius_mm: float | None = None,
         tension_reference: str = "calibration",
+        model_selection: bool = True,
+        loss: str = "linear",
     ) -> None:
         if tension_reference not in TENSION_REFERENCES:
             raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
@@ -123,6 +132,10 @@ class ElastostaticCompensation(CommandLayer):
         self.pulley_radius_mm = float(
             sc.truth.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
         )
+        self.model_selection = bool(model_selection)
+        self.loss = loss
+        self.selection = None
+        self.report: dict = {}
         self.plan = None
         self.identification = None
         self.model = None
@@ -147,16 +160,23 @@ class ElastostaticCompensation(CommandLayer):
         plan = self.make_plan()
         rig.reset()
         res = rig.execute(plan.commands_mm)
-        self.identification = identify_elastostatic(
-            rig.mechanism,
-            plan.commands_mm,
-            res.measured_mm,
-            prior=self.prior,
-            fit=self.fit,
-            noise_sigma_mm=self.noise_sigma_mm,
-            pulley_radius_mm=self.pulley_radius_mm,
-            start_state=PlayState.at(rig.home_command_mm),
-        )
+        kw = dict(prior=self.prior, noise_sigma_mm=self.noise_sigma_mm,
+                  pulley_radius_mm=self.pulley_radius_mm,
+                  start_state=PlayState.at(rig.home_command_mm), loss=self.loss)
+        if self.model_selection:
+            candidates = (self.fit,) + tuple(c for c in CANDIDATES[1:] if set(c) > set(self.fit))
+            self.selection = select_model(rig.mechanism, plan.commands_mm, res.measured_mm,
+                                          candidates=candidates, **kw)
+            self.identification = self.selection.identification
+            self.report = {"layer": "best", **self.selection.to_mapping()}
+            if not self.selection.check.passed:
+                self.report["warning"] = "best: " + self.selection.check.message
+                warnings.warn(self.report["warning"], RuntimeWarning, stacklevel=2)
+        else:
+            self.identification = identify_elastostatic(
+                rig.mechanism, plan.commands_mm, res.measured_mm, fit=self.fit, **kw)
+            self.report = {"layer": "best", "fit": list(self.fit),
+                           "dropped": self.identification.n_dropped}
         self.model = self.identification.model
         self._home = np.array(rig.home_command_mm)
         self._calibration = (np.array(plan.commands_mm), np.array(res.measured_mm))
@@ -184,6 +204,23 @@ class ElastostaticCompensation(CommandLayer):
                 tension_reference=self.tension_reference, min_tension_N=self.min_tension_N,
             )
         return self._cache[key].copy()
+
+    def prediction_covariance_mm2(self, points_mm) -> np.ndarray:
+        """Linearised covariance (n, 2, n, 2) of the identified model's position error at its
+        commands for the points (in the order given, from home): J C J^T with J = dP/dx of the
+        fitted coordinates and C their covariance. The prior of what the model gets wrong
+        because its parameters are estimated (``+gp`` adds it to its residual uncertainty)."""
+        from cdpm_env.identify.elastostatic import _fitted_jacobian
+
+        ident = self.identification
+        c = self.command_for(points_mm)
+        _, Jx = _fitted_jacobian(ident.model, ident.parameter_map, c, PlayState.at(self._home))
+        return np.einsum("nik,kl,pjl->nipj", Jx, ident.covariance, Jx)
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        info["compensation_report"] = self.report
+        return obs, info
 
 
 __all__ = ["ElastostaticCompensation", "compensated_commands"]

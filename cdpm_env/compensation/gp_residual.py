@@ -235,6 +235,8 @@ class GPResidualCompensation(CommandLayer):
         self.gp = ResidualGP(self.noise_sigma_mm, seed=self.seed)
         self.report: dict = {}
         self._cache: dict = {}
+        self._targets = np.zeros((0, 2))
+        self._model_mean = np.zeros((0, 2))
 
     # -- calibration ----------------------------------------------------------------------------
     def _inner_residuals(self):
@@ -247,13 +249,54 @@ class GPResidualCompensation(CommandLayer):
         X, E = fn()
         return np.asarray(X, dtype=np.float64), np.asarray(E, dtype=np.float64)
 
+    def _inner_covariance(self, targets):
+        """The layer below's own prediction covariance (n, 2, n, 2) on the targets, if it has
+        one (an identified model's parameter uncertainty), else None."""
+        try:
+            fn = self.env.get_wrapper_attr("prediction_covariance_mm2")
+        except AttributeError:
+            return None
+        return np.asarray(fn(targets), dtype=np.float64)
+
+    def model_error_mean_mm(self, K_model, measured_idx, innovations_mm) -> np.ndarray:
+        """Posterior mean (n, 2) of the layer below's model error at the trajectory points from
+        the direct measurements' innovations (measured error minus the residual GP's mean),
+        K_{*d} (K_dd + sigma^2 I)^-1 y_d; zero without a model or measurements."""
+        n = len(self._targets)
+        if K_model is None or not len(measured_idx):
+            return np.zeros((n, 2))
+        K = K_model.reshape(2 * n, 2 * n)
+        d = np.concatenate([[2 * i, 2 * i + 1] for i in measured_idx])
+        A = K[np.ix_(d, d)] + self.noise_sigma_mm**2 * np.eye(d.size)
+        return (K[:, d] @ np.linalg.solve(A, np.asarray(innovations_mm).ravel())).reshape(n, 2)
+
+    def total_std_mm(self, gp_std, K_model, measured_idx) -> np.ndarray:
+        """Per-axis std (n,) of the error left at the trajectory points: the residual GP's std
+        and, if the layer below has a model, its parameter-error covariance K (n, 2, n, 2)
+        conditioned on the direct measurements at ``measured_idx`` (exact Gaussian update with
+        the camera noise; the calibration residuals do not inform it, as the fit absorbed them).
+        """
+        if K_model is None:
+            return gp_std
+        n = K_model.shape[0]
+        K = K_model.reshape(2 * n, 2 * n)
+        if len(measured_idx):
+            d = np.concatenate([[2 * i, 2 * i + 1] for i in measured_idx])
+            A = K[np.ix_(d, d)] + self.noise_sigma_mm**2 * np.eye(d.size)
+            B = K[:, d]
+            K = K - B @ np.linalg.solve(A, B.T)
+        v = np.maximum(np.diag(K), 0.0).reshape(n, 2).mean(axis=1)
+        return np.sqrt(gp_std**2 + v)
+
     def bound_mm(self, std_mm) -> float:
         return atp_bound_mm(std_mm, self.noise_sigma_mm / np.sqrt(self.eval_runs))
 
     def calibrate(self, rig) -> None:
         base = self.env.unwrapped
         targets = np.asarray(base.targets_mm, dtype=np.float64)
+        self._targets = targets.copy()
         commands = self.inner_command_for(targets)
+        K_model = self._inner_covariance(targets)
         X0, E0 = self._inner_residuals()
         X, E = list(X0), list(E0)
         history, picked, dropouts = [], [], 0
@@ -263,6 +306,7 @@ class GPResidualCompensation(CommandLayer):
             if X:
                 self.gp.fit(np.array(X), np.array(E))
             _, std = self.gp.predict(targets)
+            std = self.total_std_mm(std, K_model, [p for p in picked if p is not None])
             if not X:  # no data at all: the prior says nothing yet, measure the middle first
                 std = np.full(len(targets), np.inf)
             bound = self.bound_mm(std) if np.all(np.isfinite(std)) else float("inf")
@@ -277,16 +321,25 @@ class GPResidualCompensation(CommandLayer):
             picked.append(k)
             if not np.all(np.isfinite(y)):
                 dropouts += 1
+                picked[-1] = None
                 continue
             X.append(targets[k])
             E.append(y - targets[k])
+        direct = [i for i, p in enumerate(picked) if p is not None]
+        idx = [picked[i] for i in direct]
+        if idx:
+            e_direct = np.array(E[len(X0):])
+            innovations = e_direct - self.gp.predict(targets[idx])[0]
+        else:
+            innovations = np.zeros((0, 2))
+        self._model_mean = self.model_error_mean_mm(K_model, idx, innovations)
         check = self.gp.loo_check()
         self.report = {
             "layer": "gp",
             "inner_residuals": int(len(X0)),
             "active_measurements": spent,
             "dropouts": dropouts,
-            "picked": picked,
+            "picked": [p for p in picked if p is not None],
             "history": history,
             "hyperparameters": self.gp.hyperparameters,
             "check": check,
@@ -301,7 +354,13 @@ class GPResidualCompensation(CommandLayer):
 
     # -- commands -------------------------------------------------------------------------------
     def correction_mm(self, points_mm) -> np.ndarray:
-        mean, _ = self.gp.predict(points_mm)
+        """The predicted error (n, 2) of the layer below's commands at the points: the residual
+        GP's mean, plus on the env's own trajectory the model-error mean learnt from the direct
+        measurements."""
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        mean, _ = self.gp.predict(pts)
+        if pts.shape == self._targets.shape and np.array_equal(pts, self._targets):
+            mean = mean + self._model_mean
         return mean
 
     def command_for(self, points_mm: np.ndarray) -> np.ndarray:
