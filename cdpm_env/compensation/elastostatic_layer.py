@@ -130,7 +130,7 @@ class ElastostaticCompensation(CommandLayer):
         if self.noise_sigma_mm <= 0:
             self.noise_sigma_mm = 0.01  # a noise-free camera: any small whitening scale
         self.pulley_radius_mm = float(
-            sc.truth.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
+            sc.mechanism.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
         )
         self.model_selection = bool(model_selection)
         self.loss = loss

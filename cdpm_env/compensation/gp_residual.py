@@ -51,6 +51,8 @@ from cdpm_env.compensation.layers import CommandLayer
 DEFAULT_ACTIVE_BUDGET = 20
 DEFAULT_TARGET_ATP_MM = 0.3
 DEFAULT_EVAL_RUNS = 10
+#: active measurements before the stopping rule may trust its predicted bound
+MIN_ACTIVE = 5
 #: significance of the chi-square self-checks
 CHECK_ALPHA = 0.01
 MAP_HALF_MM = 260.0
@@ -288,6 +290,21 @@ class GPResidualCompensation(CommandLayer):
         v = np.maximum(np.diag(K), 0.0).reshape(n, 2).mean(axis=1)
         return np.sqrt(gp_std**2 + v)
 
+    def _innovations_consistent(self, targets, X0, E, picked, std) -> bool:
+        """Do the direct measurements agree with what was predicted before each was taken?
+        Chi-square of ||e - mu||^2 / (std^2 + sigma^2) at the measured points, level
+        ``CHECK_ALPHA`` (using the current fit: a conservative, slightly optimistic test). The
+        stopping rule trusts the predicted bound only while this holds."""
+        idx = [p for p in picked if p is not None]
+        if not idx:
+            return True
+        e = np.array(E[len(X0):])
+        mu = self.gp.predict(targets[idx])[0] + self.model_error_mean_mm(
+            self._K_model, [], None)[idx]
+        v = std[idx] ** 2 + self.noise_sigma_mm**2
+        stat = float(np.sum((e - mu) ** 2 / v[:, None]))
+        return bool(chi2.sf(stat, 2 * len(idx)) >= CHECK_ALPHA)
+
     def bound_mm(self, std_mm) -> float:
         return atp_bound_mm(std_mm, self.noise_sigma_mm / np.sqrt(self.eval_runs))
 
@@ -297,6 +314,7 @@ class GPResidualCompensation(CommandLayer):
         self._targets = targets.copy()
         commands = self.inner_command_for(targets)
         K_model = self._inner_covariance(targets)
+        self._K_model = K_model
         X0, E0 = self._inner_residuals()
         X, E = list(X0), list(E0)
         history, picked, dropouts = [], [], 0
@@ -310,9 +328,11 @@ class GPResidualCompensation(CommandLayer):
             if not X:  # no data at all: the prior says nothing yet, measure the middle first
                 std = np.full(len(targets), np.inf)
             bound = self.bound_mm(std) if np.all(np.isfinite(std)) else float("inf")
+            consistent = self._innovations_consistent(targets, X0, E, picked, std)
             history.append({"measurements": spent, "predicted_atp_bound_mm": bound,
-                            "max_std_mm": float(np.max(std))})
-            if bound <= self.target_atp_mm or spent >= self.budget:
+                            "max_std_mm": float(np.max(std)), "innovations_ok": consistent})
+            trusted = consistent and spent >= min(MIN_ACTIVE, self.budget)
+            if (bound <= self.target_atp_mm and trusted) or spent >= self.budget:
                 break
             k = next_pose(np.where(np.isfinite(std), std, 1.0) if X else
                           -np.abs(np.arange(len(targets)) - len(targets) // 2))

@@ -11,9 +11,10 @@ each target (Eq. 3-5 of Li et al. 2023; the layer below's identified model if it
 points, the design otherwise), mapped to drive lengths by the pretension rule. With L the plant's
 inverse Jacobian one step would remove the error, but each e_k carries the camera noise. The gain
 is therefore gamma_k = 1 while the run's error is above the noise (chi-square test of
-sum ||e||^2 / (sigma^2 (1 + gamma_{k-1}^2)) against chi^2(2n), level 1 %: after a step of gain
-gamma the error carries that step's noise gamma^2 sigma^2 besides the run's own), and 1 / (j + 1)
-on the j-th run at the noise level:
+sum ||e||^2 / (sigma^2 (1 + 1 / J)) against chi^2(2n), level 0.1 %, where J is the number of
+noise draws averaged in the current correction: the error carries their mean besides the run's
+own noise), and 1 / J once at the noise level, J counting that run (and, when the layer below
+starts at the noise level, its command as one more):
 there the feed-forward converges to the mean error of those runs (a stochastic-approximation
 ILC with decreasing gain, Saab, IEEE TAC 2001), and after J such runs the noise left in the
 correction has the per-axis std sigma / sqrt(J) - the noise floor.
@@ -32,6 +33,8 @@ from cdpm_env.compensation.layers import CommandLayer
 from cdpm_env.model import kinematics
 
 DEFAULT_RUNS = 3
+#: level of the test "this run's error is above the noise"
+NOISE_TEST_ALPHA = 1e-3
 
 
 def learning_gain(anchors_mm, targets_mm) -> np.ndarray:
@@ -73,7 +76,7 @@ class ILCCompensation(CommandLayer):
         L = learning_gain(self._anchors_mm(), x)
         mech = base.mechanism
         u = u0.copy()
-        history, dropouts, at_noise, gain = [], 0, 0, 0.0
+        history, dropouts, averaged = [], 0, 0
         for k in range(self.runs):
             rig.reset()
             measured = rig.execute(u).measured_mm
@@ -83,10 +86,11 @@ class ILCCompensation(CommandLayer):
             history.append({"run": k + 1, "measurements": (k + 1) * len(x),
                             "measured_atp_mm": float(np.max(np.hypot(*e[ok].T))) if ok.any()
                             else float("nan")})
-            stat = float(np.sum(e[ok] ** 2) / (self.noise_sigma_mm**2 * (1.0 + gain**2)))
-            above = stat > chi2.ppf(0.99, 2 * max(int(ok.sum()), 1))
-            at_noise = 0 if above else at_noise + 1
-            gain = 1.0 if above else 1.0 / (at_noise + 1)
+            factor = 1.0 + (1.0 / averaged if averaged else 0.0)
+            stat = float(np.sum(e[ok] ** 2) / (self.noise_sigma_mm**2 * factor))
+            above = stat > chi2.ppf(1 - NOISE_TEST_ALPHA, 2 * max(int(ok.sum()), 1))
+            averaged = 1 if above else max(averaged, 1) + 1
+            gain = 1.0 / averaged
             history[-1].update({"chi2": stat, "gain": gain})
             u = u + gain * mech.command_from_geometric(np.einsum("nmi,ni->nm", L, e))
         self.feedforward_mm = u - u0
