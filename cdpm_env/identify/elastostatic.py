@@ -57,15 +57,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from cdpm_env.model.cables import PulleyLayout, cable_geometry
+from cdpm_env.model.cables import LinearElasticLaw, PulleyLayout, cable_geometry
 from cdpm_env.model.friction import PlayState, play_operator_with_derivative
 from cdpm_env.model.mechanism import Mechanism
 from cdpm_env.model.statics import solve_equilibrium
 
 GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common",
-          "drive_scale")
-#: the wider model of the model selection: the default plus the drive scale errors
-WIDE_FIT = ("anchors", "zero_length", "EA", "friction", "drive_scale")
+          "drive_scale", "compliance")
+#: the wider models of the model selection: the default plus series compliances (frame,
+#: routing), plus the drive scale errors
+COMPLIANT_FIT = ("anchors", "zero_length", "EA", "friction", "compliance")
+WIDE_FIT = ("anchors", "zero_length", "EA", "friction", "compliance", "drive_scale")
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 #: robust losses act on whitened residuals: a residual beyond this many sigma is down-weighted
 ROBUST_F_SCALE = 3.0
@@ -107,6 +109,10 @@ class ElastostaticModel:
         by (1 + s_i) times the commanded change from the home command, c' = c_h + (1 + s)(c - c_h),
         and the play operator and the cable see c'. Not part of ``theta`` (default 0: exactly
         the model without it).
+    series_compliance_mm_per_N : (m,) compliance c_i >= 0 in series with each cable: the elastic
+        routing between drive and exit pulley (L_r / EA) and the frame at the exit point
+        (1 / k_frame), T = (lambda - l0) / (l0 / EA + c) (:class:`LinearElasticLaw`). Not part
+        of ``theta`` (default 0).
     """
 
     mechanism: Mechanism
@@ -116,6 +122,7 @@ class ElastostaticModel:
     friction_half_width_mm: np.ndarray
     pulley_radius_mm: float = 0.0
     drive_scale: np.ndarray = 0.0
+    series_compliance_mm_per_N: np.ndarray = 0.0
 
     def __post_init__(self) -> None:
         m = self.mechanism.m
@@ -125,6 +132,7 @@ class ElastostaticModel:
             "EA_N": (m,),
             "friction_half_width_mm": (m,),
             "drive_scale": (m,),
+            "series_compliance_mm_per_N": (m,),
         }
         for k, shape in shapes.items():
             a = np.array(np.broadcast_to(np.asarray(getattr(self, k), dtype=np.float64), shape))
@@ -138,6 +146,8 @@ class ElastostaticModel:
             raise ValueError("friction_half_width_mm must be >= 0")
         if np.any(np.abs(self.drive_scale) >= 0.5):
             raise ValueError("drive_scale must be in (-0.5, 0.5)")
+        if np.any(self.series_compliance_mm_per_N < 0):
+            raise ValueError("series_compliance_mm_per_N must be >= 0")
         r = float(self.pulley_radius_mm)
         if not np.isfinite(r) or r < 0:
             raise ValueError(f"pulley_radius_mm must be finite and >= 0, got {r}")
@@ -197,12 +207,35 @@ class ElastostaticModel:
             th[4 * m :],
             self.pulley_radius_mm,
             self.drive_scale,
+            self.series_compliance_mm_per_N,
         )
 
     def with_drive_scale(self, drive_scale) -> ElastostaticModel:
         """The same model with another drive scale error (m,)."""
+        return self.with_extras(np.concatenate(
+            [np.broadcast_to(drive_scale, (self.m,)), self.series_compliance_mm_per_N]))
+
+    @property
+    def extras(self) -> np.ndarray:
+        """The parameters outside theta, (2m,): [drive scales, series compliances]."""
+        return np.concatenate([self.drive_scale, self.series_compliance_mm_per_N])
+
+    def with_extras(self, extras) -> ElastostaticModel:
+        e = np.asarray(extras, dtype=np.float64).reshape(2 * self.m)
         return ElastostaticModel(self.mechanism, self.anchors_mm, self.zero_length_mm, self.EA_N,
-                                 self.friction_half_width_mm, self.pulley_radius_mm, drive_scale)
+                                 self.friction_half_width_mm, self.pulley_radius_mm,
+                                 e[: self.m], e[self.m :])
+
+    @property
+    def has_compliance(self) -> bool:
+        return bool(np.any(self.series_compliance_mm_per_N != 0.0))
+
+    @property
+    def law(self):
+        """The cables' tension law for the statics (None: the plain law T = EA/l0 (lambda - l0))."""
+        if not self.has_compliance:
+            return None
+        return LinearElasticLaw(self.series_compliance_mm_per_N)
 
     @property
     def has_drive_scale(self) -> bool:
@@ -237,6 +270,17 @@ class ElastostaticModel:
         delta, D, end = play_operator_with_derivative(c, self.friction_half_width_mm, state)
         return c + self.zero_length_mm + delta, D, end
 
+    def extended_sensitivity(self, commands, start_state: PlayState | None = None):
+        """Positions (n, 2), dP/dtheta (n, 2, 5m) and dP/d extras (n, 2, 2m): the drive scales
+        (as :meth:`drive_scale_sensitivity`) and the series compliances,
+        dF/dc_i = -k_i T_i u_i (module docstring's sign convention)."""
+        c = self._commands(commands)
+        state = self.home_state() if start_state is None else start_state
+        P, J, Js = self.drive_scale_sensitivity(c, state)
+        l0, D, _ = self.free_lengths(c, state)
+        _, _, Jc = self.sensitivity_at(l0, D, compliance=True)
+        return P, J, np.concatenate([Js, Jc], axis=2)
+
     def drive_scale_sensitivity(self, commands, start_state: PlayState | None = None):
         """Positions (n, 2), dP/dtheta (n, 2, 5m) and dP/ds (n, 2, m) w.r.t. the drive scales.
 
@@ -265,7 +309,8 @@ class ElastostaticModel:
         """The :class:`cdpm_env.model.statics.Equilibrium` of each command, in execution order."""
         l0, _, _ = self.free_lengths(commands, start_state)
         return solve_equilibrium(
-            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, P0=P0
+            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, P0=P0,
+            law=self.law,
         )
 
     def predict(self, commands, start_state: PlayState | None = None) -> np.ndarray:
@@ -283,10 +328,15 @@ class ElastostaticModel:
         l0, D, _ = self.free_lengths(commands, start_state)
         return self.sensitivity_at(l0, D)
 
-    def sensitivity_at(self, l0: np.ndarray, D: np.ndarray):
-        """:meth:`sensitivity` for given free lengths l0 (n, m) and d l0 / d b = D (n, m)."""
+    def sensitivity_at(self, l0: np.ndarray, D: np.ndarray, compliance: bool = False):
+        """:meth:`sensitivity` for given free lengths l0 (n, m) and d l0 / d b = D (n, m);
+        with ``compliance`` also dP/dc (n, 2, m) of the series compliances.
+
+        With a series compliance c the cable law is T = k (lambda - l0), k = 1 / (l0/EA + c):
+        dT/dlambda = k, dT/dl0 = -k (1 + T/EA), dT/dEA = k T l0 / EA^2, dT/dc = -k T (which
+        reduce to EA/l0, -EA lambda/l0^2, T/EA, . at c = 0)."""
         eq = solve_equilibrium(
-            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm
+            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, law=self.law
         )
         P = eq.position_mm
         lay = PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm)
@@ -297,16 +347,24 @@ class ElastostaticModel:
         EA = self.EA_N
         uu = u[..., :, None] * u[..., None, :]
         eye = np.eye(2)
-        Hi = (EA / l0)[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+        if self.has_compliance:
+            k = 1.0 / (l0 / EA + self.series_compliance_mm_per_N)
+            Hi = k[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+            dF_dl0 = -(k * (1.0 + T / EA) * taut)[..., None] * u
+            dF_dEA = (k * T * l0 / EA**2)[..., None] * u
+        else:
+            k = EA / l0
+            Hi = (EA / l0)[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+            dF_dl0 = -(EA * lam / l0**2 * taut)[..., None] * u  # (n, m, 2)
+            dF_dEA = (T / EA)[..., None] * u
         Hi *= taut[..., None, None]
         H = Hi.sum(axis=1)
-        dF_dl0 = -(EA * lam / l0**2 * taut)[..., None] * u  # (n, m, 2)
         G = np.zeros((n, 2, 5 * m))
         if self.pulley_radius_mm == 0.0:
             for i in range(m):
                 G[:, :, 2 * i : 2 * i + 2] = Hi[:, i]
         G[:, :, 2 * m : 3 * m] = np.transpose(dF_dl0, (0, 2, 1))
-        G[:, :, 3 * m : 4 * m] = np.transpose((T / EA)[..., None] * u, (0, 2, 1))
+        G[:, :, 3 * m : 4 * m] = np.transpose(dF_dEA, (0, 2, 1))
         G[:, :, 4 * m :] = np.transpose(dF_dl0 * D[..., None], (0, 2, 1))
         J = np.linalg.solve(H, G)
         if self.pulley_radius_mm > 0.0:
@@ -318,10 +376,14 @@ class ElastostaticModel:
                     a[j] += s * h
                     cols.append(
                         solve_equilibrium(
-                            a.reshape(m, 2), l0, EA, self.weight_N, self.pulley_radius_mm, P0=P
+                            a.reshape(m, 2), l0, EA, self.weight_N, self.pulley_radius_mm, P0=P,
+                            law=self.law,
                         ).position_mm
                     )
                 J[:, :, j] = (cols[0] - cols[1]) / (2 * h)
+        if compliance:
+            Gc = np.transpose(-(k * T * taut)[..., None] * u, (0, 2, 1))
+            return P, J, np.linalg.solve(H, Gc)
         return P, J
 
     # -- inverse --------------------------------------------------------------------------------
@@ -371,7 +433,7 @@ class ElastostaticModel:
             raise ValueError(f"targets_mm must be a finite (n, 2) array, got shape {P.shape}")
         T = self.tensions_for(P, pretension_N, min_tension_N, reference_tensions_N)
         lam, _, _ = cable_geometry(PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm), P)
-        l0 = lam / (1.0 + T / self.EA_N)
+        l0 = (lam - T * self.series_compliance_mm_per_N) / (1.0 + T / self.EA_N)
         s = l0 - self.zero_length_mm
         cp = invert_play(s, self.friction_half_width_mm,
                          self.home_state() if start_state is None else start_state)
@@ -446,6 +508,13 @@ class ElastostaticPrior:
     friction_sigma_mm: float = 0.5
     #: drive scale errors s ~ N(0, 1 %): a guide 8 degrees out of line, or a drum radius 1 % off
     drive_scale_sigma: float = 0.01
+    #: series compliance c >= 0 ~ N(0, 0.5 mm/N) truncated: 1.5 m of routing of a 5 kN cable is
+    #: 0.3 mm/N, an exit point on a 30 N/mm profile frame 0.03 mm/N
+    compliance_sigma_mm_per_N: float = 0.5
+
+    def sigma_extras(self, m: int) -> np.ndarray:
+        return np.concatenate([np.full(m, self.drive_scale_sigma),
+                               np.full(m, self.compliance_sigma_mm_per_N)])
 
     def mean_model(self, mechanism: Mechanism, pulley_radius_mm: float = 0.0) -> ElastostaticModel:
         return ElastostaticModel.nominal(mechanism, pulley_radius_mm, self.friction_mean_mm)
@@ -482,7 +551,7 @@ class ParameterMap:
     G: np.ndarray  # (5m, k)
     names: tuple  # k names of x
     groups: tuple  # k group names
-    S: np.ndarray | None = None  # (m, k): x -> drive scale errors (None: not fitted)
+    S: np.ndarray | None = None  # (2m, k): x -> extras [drive scales, compliances] (None: none)
 
     @classmethod
     def build(cls, m: int, fit) -> ParameterMap:
@@ -521,24 +590,32 @@ class ParameterMap:
                 groups.append(grp + "_common")
         G = np.array(cols).T if cols else np.zeros((5 * m, 0))
         S = None
-        if "drive_scale" in fit:
-            k0 = G.shape[1]
-            G = np.hstack([G, np.zeros((5 * m, m))])
-            S = np.hstack([np.zeros((m, k0)), np.eye(m)])
-            names += [f"s{i + 1}" for i in range(m)]
-            groups += ["drive_scale"] * m
+        for grp, off, label in (("compliance", m, "c"), ("drive_scale", 0, "s")):
+            if grp in fit:
+                k0 = G.shape[1]
+                G = np.hstack([G, np.zeros((5 * m, m))])
+                block = np.zeros((2 * m, m))
+                block[off : off + m] = np.eye(m)
+                S = np.hstack([np.zeros((2 * m, k0)) if S is None else S, block])
+                names += [f"{label}{i + 1}" for i in range(m)]
+                groups += [grp] * m
+        if S is not None and S.shape[1] < G.shape[1]:
+            S = np.hstack([np.zeros((2 * m, G.shape[1] - S.shape[1])), S])
         return cls(fit, G, tuple(names), tuple(groups), S)
 
-    def x_of_drive_scale(self, drive_scale) -> np.ndarray:
-        """The fitted coordinates' share of a drive scale vector (m,) (0 if not fitted)."""
+    def x_of_extras(self, extras) -> np.ndarray:
+        """The fitted coordinates' share of an extras vector (2m,) (0 if none is fitted)."""
         if self.S is None:
             return np.zeros(self.G.shape[1])
-        return self.S.T @ np.asarray(drive_scale, dtype=np.float64)
+        return self.S.T @ np.asarray(extras, dtype=np.float64)
 
-    def drive_scale_of(self, x, base_drive_scale) -> np.ndarray:
+    def extras_of(self, x, base_extras) -> np.ndarray:
+        """The extras (2m,) of fitted coordinates x, the unfitted ones from ``base_extras``."""
+        base = np.asarray(base_extras, dtype=np.float64)
         if self.S is None:
-            return np.asarray(base_drive_scale, dtype=np.float64)
-        return self.S @ x
+            return base
+        fitted = np.any(self.S != 0, axis=1)
+        return np.where(fitted, self.S @ x, base)
 
     def base(self, theta_fixed: np.ndarray) -> np.ndarray:
         """theta with the fitted entries zeroed (the fixed part)."""
@@ -611,8 +688,8 @@ def _fitted_jacobian(model: ElastostaticModel, pmap: ParameterMap, commands, sta
     if pmap.S is None:
         P, J = model.sensitivity(commands, start_state)
         return P, J @ pmap.G
-    P, J, Js = model.drive_scale_sensitivity(commands, start_state)
-    return P, J @ pmap.G + Js @ pmap.S
+    P, J, Je = model.extended_sensitivity(commands, start_state)
+    return P, J @ pmap.G + Je @ pmap.S
 
 
 def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism,
@@ -633,7 +710,8 @@ def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism
             normal = -uy * v[jx] + ux * v[jy]
             terms.append((along, i, "exit point along its cable"))
             terms.append((normal, i, "exit point normal to its cable"))
-    labels = {"dl": "zero length", "EA": "EA", "b": "friction", "s": "drive scale"}
+    labels = {"dl": "zero length", "EA": "EA", "b": "friction", "s": "drive scale",
+              "c": "series compliance"}
     for j, nm in enumerate(names):
         if nm.startswith("a"):
             continue
@@ -691,7 +769,8 @@ class _Coordinates:
 
     def __init__(self, pmap: ParameterMap, ea_nom: float, x_sigma: np.ndarray):
         self.ea = np.array([grp.startswith("EA") for grp in pmap.groups], dtype=bool)
-        self.fr = np.array([grp.startswith("friction") for grp in pmap.groups], dtype=bool)
+        self.fr = np.array([grp.startswith("friction") or grp == "compliance"
+                            for grp in pmap.groups], dtype=bool)
         self.ea_nom = float(ea_nom)
         self.scale = np.where(self.ea, x_sigma / self.ea_nom, x_sigma)
 
@@ -797,17 +876,16 @@ def identify_elastostatic(
     mean_model = pri.mean_model(mechanism, pulley_radius_mm)
     start_model = mean_model if initial is None else initial
     x_prior = pmap.x_of(mean_model.theta)
-    x_sigma = pmap.x_of(pri.sigma_theta(mechanism)) + pmap.x_of_drive_scale(
-        np.full(m, pri.drive_scale_sigma))
+    x_sigma = pmap.x_of(pri.sigma_theta(mechanism)) + pmap.x_of_extras(pri.sigma_extras(m))
     base = pmap.base(start_model.theta)
-    x0 = pmap.x_of(start_model.theta) + pmap.x_of_drive_scale(start_model.drive_scale)
+    x0 = pmap.x_of(start_model.theta) + pmap.x_of_extras(start_model.extras)
     G = pmap.G
     coords = _Coordinates(pmap, mechanism.cable_EA_N, x_sigma)
     yv = y[valid]
 
     def model_of(x):
         th = template.with_theta(base + G @ x)
-        return th.with_drive_scale(pmap.drive_scale_of(x, start_model.drive_scale))
+        return th.with_extras(pmap.extras_of(x, start_model.extras))
 
     template = start_model
 
@@ -842,7 +920,9 @@ def identify_elastostatic(
         "zero_length_mm": theta_std[2 * m : 3 * m],
         "EA_N": theta_std[3 * m : 4 * m],
         "friction_half_width_mm": theta_std[4 * m :],
-        "drive_scale": (np.abs(pmap.S) @ x_std) if pmap.S is not None else np.zeros(m),
+        "drive_scale": (np.abs(pmap.S) @ x_std)[:m] if pmap.S is not None else np.zeros(m),
+        "series_compliance_mm_per_N": (np.abs(pmap.S) @ x_std)[m:] if pmap.S is not None
+        else np.zeros(m),
     }
     r = yv - model.predict(c, state)[valid]
     rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if N else float("nan")
@@ -865,6 +945,7 @@ __all__ = [
     "LOSSES",
     "ParameterMap",
     "WIDE_FIT",
+    "COMPLIANT_FIT",
     "describe_combination",
     "home_command",
     "home_state",

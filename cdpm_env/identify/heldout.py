@@ -1,7 +1,8 @@
 """Model selection and the held-out self-check of the elastostatic identification.
 
 :func:`select_model` fits the candidate parameter sets (default: the rig's modelled physics,
-then the wider model with the drive scale errors, ``WIDE_FIT``) and keeps the one of least
+then with series compliances (frame, routing), ``COMPLIANT_FIT``, then also with the drive
+scale errors, ``WIDE_FIT``) and keeps the one of least
 Bayesian information criterion, BIC = chi^2 + k ln(2N) over the whitened data rows (Schwarz,
 Ann. Stat. 1978): a parameter whose effect is absent lowers chi^2 by ~1 and pays ln(2N) ~ 4.4
 (N = 40), so it costs nothing; one whose effect is there pays for itself many times.
@@ -29,6 +30,7 @@ import numpy as np
 from scipy.stats import chi2 as chi2_law
 
 from cdpm_env.identify.elastostatic import (
+    COMPLIANT_FIT,
     DEFAULT_FIT,
     WIDE_FIT,
     ElastostaticIdentification,
@@ -37,7 +39,8 @@ from cdpm_env.identify.elastostatic import (
 
 DEFAULT_FOLDS = 5
 DEFAULT_ALPHA = 0.01
-CANDIDATES = (DEFAULT_FIT, WIDE_FIT)
+#: nested candidates, narrow to wide
+CANDIDATES = (DEFAULT_FIT, COMPLIANT_FIT, WIDE_FIT)
 
 
 @dataclass(frozen=True)
