@@ -86,7 +86,8 @@ class ElastostaticCompensation(CommandLayer):
     min_tension_N : minimum cable tension of the commanded distributions.
     noise_sigma_mm : the camera's noise per axis (default: the scenario's [sensor] value, a
         known specification of the measuring system).
-    pulley_radius_mm : the known pulley radius (default: the scenario's design value).
+    pulley_radius_mm : the known pulley radius (default: the design value, ``[mechanism]
+        pulley_radius_mm``; the true radius is the rig's secret).
     tension_reference : ``"calibration"`` (default) or ``"pretension"``, see
         :func:`compensated_commands`.
     """

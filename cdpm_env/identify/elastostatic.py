@@ -753,6 +753,8 @@ def _validated_data(mechanism: Mechanism, commands, measured, noise_sigma_mm):
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise ValueError(f"measured row {row} is not finite (a dropout is a row of NaN)")
+    if nan_rows.all():
+        raise ValueError("measured has no detected row (every row is NaN)")
     if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
         raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
     return c, y, ~nan_rows
