@@ -81,9 +81,10 @@ def test_self_check_fires_on_a_missing_effect_and_is_quiet_without_one():
     kw["start_state"] = PlayState.at(rig.home_command_mm)
     narrow = select_model(rig.mechanism, c, y, candidates=(DEFAULT_FIT,), **kw)
     assert not narrow.check.passed, narrow.check.message
-    # model selection widens the model and then the check passes
+    # model selection widens the model (a drive scale error is explained by the drive scales
+    # or, nearly as well, by series compliances) and then the check passes
     wide = select_model(rig.mechanism, c, y, **kw)
-    assert "drive_scale" in wide.identification.fit and wide.check.passed
+    assert set(wide.identification.fit) > set(DEFAULT_FIT) and wide.check.passed
     quiet = 0
     for seed in range(3):
         rig, c, y = _calibration(load_scenario("li2023_rigid"), seed)

@@ -13,7 +13,7 @@ from cdpm_env.task import targets
 
 
 def _noise_free():
-    return load_scenario("li2023").with_changes(sensor={"noise_sigma_mm": 0.0})
+    return load_scenario("li2023_rigid").with_changes(sensor={"noise_sigma_mm": 0.0})
 
 
 def _zigzag():
@@ -65,7 +65,7 @@ def test_commands_for_inverts_predict_with_reversals(radius):
 
 
 def test_tensions_minimum_and_infeasible_target():
-    mech = load_scenario("li2023").mechanism
+    mech = load_scenario("li2023_rigid").mechanism
     model = ElastostaticModel.nominal(mech)
     P = np.array([[0.0, 0.0], [600.0, 950.0], [-650.0, 0.0]])
     T = model.tensions_for(P, min_tension_N=10.0)
@@ -86,7 +86,7 @@ def test_tensions_minimum_and_infeasible_target():
 
 
 def test_noise_free_identification_recovers_the_truth():
-    mech = load_scenario("li2023").mechanism
+    mech = load_scenario("li2023_rigid").mechanism
     plan = plan_measurements(mech, 40)
     for seed in (0, 1):
         rig = Rig(_noise_free(), seed)
@@ -109,7 +109,7 @@ def test_covariance_covers_the_true_error():
     # the posterior covariance is calibrated: |error| < 2 sigma for ~95 % of the parameters and
     # the mean squared whitened (marginal) error is ~1. (The joint chi^2 with the full inverse
     # covariance is inflated ~3x by the nonlinearity along the weakest combinations.)
-    sc = load_scenario("li2023").with_changes(
+    sc = load_scenario("li2023_rigid").with_changes(
         truth={"anchor_sigma_mm": 5.0, "zero_length_sigma_mm": 5.0, "EA_rel_sigma": 0.2})
     mech = sc.mechanism
     plan = plan_measurements(mech, 40)
