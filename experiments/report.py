@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import stats
+from experiments import compensation_plots, stats
 from experiments.cache import atomic_write
 
 #: The scalar fields of a record, in CSV column order (extra scalar fields follow, sorted).
@@ -427,6 +427,8 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
                 p = render_rig(records, out_dir / f"rig{tag}_{tt}.png", best, scenario=scn,
                                trajectory=traj, seed=seed)
                 files += [p] if p else []
+        files += compensation_plots.make_plots(records, out_dir, scenario=scn, trajectory=main,
+                                               tag=tag, figure=_figure, save=save_figure)
     return files
 
 

@@ -21,7 +21,8 @@ from cdpm_env.cli.rigfiles import (
     read_rig_toml,
     run_cli,
 )
-from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap, identify_elastostatic
+from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap
+from cdpm_env.identify.heldout import CANDIDATES, select_model
 
 DEFAULT_NOISE_SIGMA_MM = 0.16
 
@@ -40,28 +41,38 @@ def _parser() -> argparse.ArgumentParser:
 
 def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAULT_FIT):
     """The CLI's work as a function: returns the identification (raises RigIOError/ValueError)."""
+    return calibrate_files_checked(rig_toml, measured_csv, out, noise_sigma_mm=noise_sigma_mm,
+                                   fit=fit)[0]
+
+
+def calibrate_files_checked(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAULT_FIT):
+    """:func:`calibrate_files` that also returns the held-out self-check
+    (:class:`cdpm_env.identify.heldout.HeldoutCheck`)."""
     rig = read_rig_toml(rig_toml)
     fit = tuple(fit)
     k = ParameterMap.build(rig.mechanism.m, fit).G.shape[1]
     data = read_measured_csv(measured_csv, rig.mechanism, min_rows=(k + 1) // 2)
     sigma = noise_sigma_mm if noise_sigma_mm is not None else (
         rig.noise_sigma_mm if rig.noise_sigma_mm else DEFAULT_NOISE_SIGMA_MM)
-    ident = identify_elastostatic(
-        rig.mechanism, data.commands_mm, data.measured_mm, fit=fit,
-        noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm,
-    )
-    atomic_write_text(out, identified_toml_text(rig, ident))
-    return ident
+    # the pipeline of `best`: model selection over the wider models, held-out self-check
+    candidates = (fit,) + tuple(c for c in CANDIDATES[1:] if set(c) > set(fit))
+    sel = select_model(rig.mechanism, data.commands_mm, data.measured_mm, candidates=candidates,
+                       noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm)
+    ident = sel.identification
+    atomic_write_text(out, identified_toml_text(rig, ident)
+                      + f"\n# {sel.check.message}\n# selected fit: {','.join(ident.fit)}\n")
+    return ident, sel.check
 
 
 def main(argv=None) -> int:
     def work(args) -> str:
         fit = tuple(s.strip() for s in args.fit.split(",") if s.strip())
-        ident = calibrate_files(args.rig_toml, args.measured_csv, args.out,
-                                noise_sigma_mm=args.noise_sigma_mm, fit=fit)
+        ident, check = calibrate_files_checked(args.rig_toml, args.measured_csv, args.out,
+                                               noise_sigma_mm=args.noise_sigma_mm, fit=fit)
         return (f"identified {len(ident.x)} parameters from {ident.n_measurements} measurements: "
                 f"rms residual {ident.rms_residual_mm:.4f} mm, condition number "
-                f"{ident.condition_number:.3g}, {len(ident.weak)} weak combination(s) -> {args.out}")
+                f"{ident.condition_number:.3g}, {len(ident.weak)} weak combination(s), fit "
+                f"{','.join(ident.fit)}; {check.message} -> {args.out}")
 
     return run_cli("calibrate", _parser(), argv, work)
 

@@ -110,6 +110,8 @@ def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification) -> str
             "EA_N": mdl.EA_N,
             "friction_half_width_mm": mdl.friction_half_width_mm,
             "pulley_radius_mm": mdl.pulley_radius_mm,
+            "drive_scale": mdl.drive_scale,
+            "series_compliance_mm_per_N": mdl.series_compliance_mm_per_N,
             "noise_sigma_mm": ident.noise_sigma_mm,
             "fit": list(ident.fit),
             "n_measurements": int(ident.n_measurements),
@@ -231,7 +233,13 @@ def read_identified_toml(path) -> tuple[ElastostaticModel, RigFile]:
     b = _array(path, "[identified]", "friction_half_width_mm", t["friction_half_width_mm"], (m,))
     if np.any(ea <= 0) or np.any(b < 0):
         raise RigIOError(f"{path}: [identified] needs EA_N > 0 and friction_half_width_mm >= 0")
-    return ElastostaticModel(rig.mechanism, a, dl, ea, b, rig.pulley_radius_mm), rig
+    extras = [_array(path, "[identified]", key, t.get(key, np.zeros(m)), (m,))
+              for key in ("drive_scale", "series_compliance_mm_per_N")]
+    try:
+        model = ElastostaticModel(rig.mechanism, a, dl, ea, b, rig.pulley_radius_mm, *extras)
+    except ValueError as exc:
+        raise RigIOError(f"{path}: [identified] {exc}") from None
+    return model, rig
 
 
 _CABLE = re.compile(r"^c([0-9]+)$")
