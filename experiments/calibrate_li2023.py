@@ -14,13 +14,14 @@ figures are the medians over the seeds of:
   grid-IDW (1.791 / 1.569 / 1.548 mm).
 
 Free parameters (``--free``; default): the exit-point and zero-length error sigmas (they set the
-uncompensated error), the pulley friction (the direction-dependent error no direction-blind method
-removes), the linear guides' misalignment (the drives' cosine error) and the frame stiffness at the
-exit points. Each is held inside the range a real rig of this kind allows (:data:`PLAUSIBLE`,
-sources in docs/calibration.md) by a penalty outside it. Fixed at values from their sources: the
-15 mm design / 15.5 mm true pulley radius, the elastic routing (= the 1500 mm drive segment), the
-sensor scale error, the creep law, EA 5000 N with an 11 % spread, and the paper's camera (sigma
-0.16 mm per axis: mean radial error 0.2 mm, Section 4.1). The objective is the sum of squared log
+uncompensated error) and the pulley friction (the direction-dependent error no direction-blind
+method removes); the linear guides' misalignment, the frame stiffness and the routing length may
+be freed too (they have no leverage on the figures after compensation). Each is held inside
+the range a real rig of this kind allows (:data:`PLAUSIBLE`, sources in docs/calibration.md) by
+a penalty outside it. Fixed at values from their sources: the 15 mm design / 15.5 mm true pulley
+radius, the elastic routing, the guide misalignment, the frame stiffness, the sensor scale
+error, the creep law, EA 5000 N with an 11 % spread, and the paper's camera (sigma 0.16 mm per
+axis: mean radial error 0.2 mm, Section 4.1). The objective is the sum of squared log
 ratios ours / paper of the population medians over ``--seeds`` rigs, minimised by Nelder-Mead on
 log parameters with common random numbers (the same seeds throughout, so it is smooth).
 
@@ -69,9 +70,9 @@ FIGURES = (
 #: Figures whose population median the shipped li2023 holds within +-25 % of the paper (on the
 #: fixed seeds of tests/test_compare.py), and those it cannot, with their side (why:
 #: docs/calibration.md).
-MATCHED = ("static_mean_none", "static_max_none", "static_mean_issa", "static_max_issa", "atp_none",
-           "atp_issa", "atp_idw40", "atp_idw20", "atp_idw10")
-UNMATCHED: dict = {}
+MATCHED = ("static_mean_none", "static_max_none", "static_max_issa", "atp_none", "atp_issa",
+           "atp_idw10")
+UNMATCHED = {"static_mean_issa": "below", "atp_idw40": "above", "atp_idw20": "above"}
 
 ALL_PARAMETERS = {
     "anchor_sigma_mm": "truth",
@@ -83,12 +84,12 @@ ALL_PARAMETERS = {
     "frame_stiffness_N_per_mm": "truth",
     "drive_scale_sigma": "truth",
     "creep_ratio": "truth",
+    "routing_length_mm": "truth",
 }
-DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N",
-                "guide_misalignment_sigma_deg", "frame_stiffness_N_per_mm")
+DEFAULT_FREE = ("anchor_sigma_mm", "zero_length_sigma_mm", "friction_N")
 X0 = {"anchor_sigma_mm": 4.0, "zero_length_sigma_mm": 3.0, "cable_EA_N": 5000.0, "friction_N": 3.0,
       "EA_rel_sigma": 0.1, "guide_misalignment_sigma_deg": 3.0, "frame_stiffness_N_per_mm": 50.0,
-      "drive_scale_sigma": 0.001, "creep_ratio": 0.1}
+      "drive_scale_sigma": 0.001, "creep_ratio": 0.1, "routing_length_mm": 750.0}
 #: Physically plausible ranges for this rig (docs/calibration.md gives the source of each); the
 #: fit pays a penalty of 10 log(x / bound)^2 outside them.
 PLAUSIBLE = {
@@ -101,6 +102,7 @@ PLAUSIBLE = {
     "drive_scale_sigma": (0.0, 0.003),
     "creep_ratio": (0.0, 0.3),
     "cable_EA_N": (2000.0, 20000.0),
+    "routing_length_mm": (300.0, 1500.0),
 }
 
 
@@ -212,6 +214,12 @@ def population(seeds, n_runs: int, values: dict | None = None) -> dict:
     (the share of rigs whose figure is below the paper's, in %)."""
     with tempfile.TemporaryDirectory() as tmp:
         per_seed = figures_per_seed(values or {}, seeds, n_runs, Path(tmp))
+    return summarise_population(per_seed, list(seeds), n_runs)
+
+
+def summarise_population(per_seed: dict, seeds: list, n_runs: int) -> dict:
+    """:func:`population` from per-seed figures ``{figure: [value per seed]}`` (e.g. merged
+    from several processes that each ran a range of seeds)."""
     out = {}
     for k, vals in per_seed.items():
         v = np.asarray(vals)
@@ -220,7 +228,32 @@ def population(seeds, n_runs: int, values: dict | None = None) -> dict:
                   "paper_percentile": float(100.0 * np.mean(v < PAPER[k])),
                   "ratio": float(np.median(v) / PAPER[k])}
     return {"seeds": [int(seeds[0]), int(seeds[-1])], "n_seeds": len(seeds), "n_runs": n_runs,
-            "figures": out}
+            "figures": out, "per_seed": per_seed}
+
+
+LABELS = {
+    "static_mean_none": "static points, mean error before",
+    "static_max_none": "static points, max error before",
+    "static_mean_issa": "static points, mean error after ISSA",
+    "static_max_issa": "static points, max error after ISSA",
+    "atp_none": "P2P3 AT_p before",
+    "atp_issa": "P2P3 AT_p after ISSA",
+    "atp_idw40": "P2P3 AT_p after IDW 40 mm",
+    "atp_idw20": "P2P3 AT_p after IDW 20 mm",
+    "atp_idw10": "P2P3 AT_p after IDW 10 mm",
+}
+
+
+def markdown_table(pop: dict) -> str:
+    """The docs table of a :func:`population` result."""
+    rows = ["| figure | paper | median | q10 - q90 | paper's percentile | ratio | within +-25 % |",
+            "|---|---|---|---|---|---|---|"]
+    for k, f in pop["figures"].items():
+        ok = "yes" if 0.75 <= f["ratio"] <= 1.25 else "**no**"
+        rows.append(f"| {LABELS[k]} | {PAPER[k]:.3f} mm | {f['median']:.3f} mm | "
+                    f"{f['q10']:.2f} - {f['q90']:.2f} mm | {f['paper_percentile']:.0f} % | "
+                    f"{f['ratio']:.2f} | {ok} |")
+    return "\n".join(rows)
 
 
 def main(argv=None) -> int:
@@ -259,7 +292,7 @@ def main(argv=None) -> int:
         result = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
         result["population"] = population(list(range(args.population)), args.n_runs)
         atomic_write(args.out, json.dumps(result, indent=1))
-        print(json.dumps(result["population"], indent=1))
+        print(markdown_table(result["population"]))
         return 0
     if args.shipped_only:
         result = json.loads(Path(args.out).read_text())

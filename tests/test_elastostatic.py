@@ -1,4 +1,5 @@
 """The elastostatic model: forward = the rig, exact inverse, identification and its covariance."""
+# (li2023_rigid: the rig whose physics is exactly the model; li2023 has unmodelled effects)
 
 import numpy as np
 import pytest
