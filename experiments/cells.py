@@ -18,10 +18,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cdpm_env.compensation.layers import GeometricCompensation, GridIDWCompensation
+from cdpm_env.compensation.reports import layer_reports
 from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task import metrics
-from cdpm_env.compensation.reports import layer_reports
 from experiments.cache import source_hash
 from experiments.methods import (
     PAPER_BUDGET,

@@ -76,7 +76,7 @@ def _calibration(sc, seed):
 
 
 def test_self_check_fires_on_a_missing_effect_and_is_quiet_without_one():
-    kw = dict(noise_sigma_mm=0.16)
+    kw = {"noise_sigma_mm": 0.16}
     rig, c, y = _calibration(_drive_scale_scenario(), 1)
     kw["start_state"] = PlayState.at(rig.home_command_mm)
     narrow = select_model(rig.mechanism, c, y, candidates=(DEFAULT_FIT,), **kw)

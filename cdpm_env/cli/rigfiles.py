@@ -26,11 +26,11 @@ import io
 import math
 import re
 import sys
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
 from cdpm_env.fileio import atomic_write
 from cdpm_env.identify.elastostatic import ElastostaticIdentification, ElastostaticModel

@@ -161,9 +161,9 @@ class ElastostaticCompensation(CommandLayer):
         plan = self.make_plan()
         rig.reset()
         res = rig.execute(plan.commands_mm)
-        kw = dict(prior=self.prior, noise_sigma_mm=self.noise_sigma_mm,
-                  pulley_radius_mm=self.pulley_radius_mm,
-                  start_state=PlayState.at(rig.home_command_mm), loss=self.loss)
+        kw = {"prior": self.prior, "noise_sigma_mm": self.noise_sigma_mm,
+                  "pulley_radius_mm": self.pulley_radius_mm,
+                  "start_state": PlayState.at(rig.home_command_mm), "loss": self.loss}
         if self.model_selection:
             candidates = (self.fit,) + tuple(c for c in CANDIDATES[1:] if set(c) > set(self.fit))
             self.selection = select_model(rig.mechanism, plan.commands_mm, res.measured_mm,

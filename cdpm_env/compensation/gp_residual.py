@@ -78,15 +78,11 @@ def atp_bound_mm(std_mm, eval_sigma_mm: float = 0.0, level: float = 0.95) -> flo
     v = v[v > 0]
 
     def excess(t):
-        return np.sum(np.log1p(-np.exp(-(t**2) / (2 * v)))) - np.log(level)
+        with np.errstate(divide="ignore"):
+            return np.sum(np.log1p(-np.exp(-(t**2) / (2 * v)))) - np.log(level)
 
     hi = float(np.sqrt(2 * v.max() * np.log(v.size / (1 - level))) * 2 + 1e-12)
     return float(brentq(excess, 1e-12, hi, xtol=1e-12))
-
-
-def per_axis_std(radial_std_mm) -> np.ndarray:
-    """The per-axis std of an isotropic 2-D error from its radial std sqrt(E||e||^2)."""
-    return np.asarray(radial_std_mm, dtype=np.float64) / np.sqrt(2.0)
 
 
 @dataclass
@@ -356,7 +352,7 @@ class GPResidualCompensation(CommandLayer):
         check = self.gp.loo_check()
         self.report = {
             "layer": "gp",
-            "inner_residuals": int(len(X0)),
+            "inner_residuals": len(X0),
             "active_measurements": spent,
             "dropouts": dropouts,
             "picked": [p for p in picked if p is not None],

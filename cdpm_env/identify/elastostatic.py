@@ -795,8 +795,8 @@ def _solve(resid, jac, coords: _Coordinates, xi0, shifts, loss, max_nfev):
     wins. A robust ``loss`` (scipy's trust-region reflective, which supports it) then restarts
     from the least-squares solution."""
     sol, nfev = None, 0
-    f = lambda xi: resid(coords.nat(xi))  # noqa: E731
-    fj = lambda xi: jac(coords.nat(xi)) * coords.dnat(xi)[None, :]  # noqa: E731
+    f = lambda xi: resid(coords.nat(xi))
+    fj = lambda xi: jac(coords.nat(xi)) * coords.dnat(xi)[None, :]
     for shift in shifts:
         cand = least_squares(f, np.where(coords.ea, xi0 + shift, xi0), jac=fj,
                              x_scale=coords.scale, method="lm", ftol=1e-15, xtol=1e-15,
@@ -938,16 +938,16 @@ def identify_elastostatic(
 
 
 __all__ = [
+    "COMPLIANT_FIT",
     "DEFAULT_FIT",
     "DEFAULT_MIN_TENSION_N",
     "GROUPS",
+    "LOSSES",
+    "WIDE_FIT",
     "ElastostaticIdentification",
     "ElastostaticModel",
     "ElastostaticPrior",
-    "LOSSES",
     "ParameterMap",
-    "WIDE_FIT",
-    "COMPLIANT_FIT",
     "describe_combination",
     "home_command",
     "home_state",

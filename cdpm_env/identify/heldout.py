@@ -125,15 +125,17 @@ def heldout_check(mechanism, commands, measured, identification: ElastostaticIde
 def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
                  folds: int = DEFAULT_FOLDS, alpha: float = DEFAULT_ALPHA,
                  **identify_kwargs) -> SelectedModel:
-    """Fit each candidate fit (the later ones start from the first's model), keep the least
+    """Fit each candidate fit (the later ones start from the first's model, with one start),
+    keep the least
     BIC, run the held-out check on it (module docstring)."""
     if not candidates:
         raise ValueError("candidates must name at least one fit")
     fits, first = [], None
     for fit in candidates:
         kw = dict(identify_kwargs)
-        if first is not None:
+        if first is not None:  # nested: start from the narrower model, one start
             kw.setdefault("initial", first.model)
+            kw.setdefault("multistart", False)
         ident = identify_elastostatic(mechanism, commands, measured, fit=tuple(fit), **kw)
         first = first or ident
         fits.append(ident)
