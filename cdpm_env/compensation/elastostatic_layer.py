@@ -211,11 +211,11 @@ class ElastostaticCompensation(CommandLayer):
         commands for the points (in the order given, from home): J C J^T with J = dP/dx of the
         fitted coordinates and C their covariance. The prior of what the model gets wrong
         because its parameters are estimated (``+gp`` adds it to its residual uncertainty)."""
-        from cdpm_env.identify.elastostatic import _fitted_jacobian
+        from cdpm_env.identify.elastostatic import fitted_jacobian
 
         ident = self.identification
         c = self.command_for(points_mm)
-        _, Jx = _fitted_jacobian(ident.model, ident.parameter_map, c, PlayState.at(self._home))
+        _, Jx = fitted_jacobian(ident.model, ident.parameter_map, c, PlayState.at(self._home))
         return np.einsum("nik,kl,pjl->nipj", Jx, ident.covariance, Jx)
 
     def reset(self, **kwargs):

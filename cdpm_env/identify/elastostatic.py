@@ -678,12 +678,12 @@ class ElastostaticIdentification:
 
     def prediction_std(self, commands, start_state: PlayState | None = None) -> np.ndarray:
         """Radial standard deviation (n,) mm of the predicted positions of ``commands``."""
-        Jx = _fitted_jacobian(self.model, self.parameter_map, commands, start_state)[1]
+        Jx = fitted_jacobian(self.model, self.parameter_map, commands, start_state)[1]
         C = np.einsum("nik,kl,njl->nij", Jx, self.covariance, Jx)
         return np.sqrt(np.maximum(C[:, 0, 0] + C[:, 1, 1], 0.0))
 
 
-def _fitted_jacobian(model: ElastostaticModel, pmap: ParameterMap, commands, start_state):
+def fitted_jacobian(model: ElastostaticModel, pmap: ParameterMap, commands, start_state):
     """Positions (n, 2) and dP/dx (n, 2, k) w.r.t. the fitted coordinates."""
     if pmap.S is None:
         P, J = model.sensitivity(commands, start_state)
@@ -899,7 +899,7 @@ def identify_elastostatic(
         return r
 
     def jac(x):
-        Jx = _fitted_jacobian(model_of(x), pmap, c, state)[1][valid]
+        Jx = fitted_jacobian(model_of(x), pmap, c, state)[1][valid]
         Jd = -Jx.reshape(2 * N, k) / noise_sigma_mm
         if use_prior:
             Jd = np.vstack([Jd, np.diag(1.0 / x_sigma)])
@@ -949,6 +949,7 @@ __all__ = [
     "ElastostaticPrior",
     "ParameterMap",
     "describe_combination",
+    "fitted_jacobian",
     "home_command",
     "home_state",
     "identify_elastostatic",
