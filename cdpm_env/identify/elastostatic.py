@@ -276,9 +276,10 @@ class ElastostaticModel:
         dF/dc_i = -k_i T_i u_i (module docstring's sign convention)."""
         c = self._commands(commands)
         state = self.home_state() if start_state is None else start_state
-        P, J, Js = self.drive_scale_sensitivity(c, state)
         l0, D, _ = self.free_lengths(c, state)
-        _, _, Jc = self.sensitivity_at(l0, D, compliance=True)
+        P, J, Jc = self.sensitivity_at(l0, D, compliance=True)
+        m = self.m
+        Js = J[:, :, 2 * m : 3 * m] * self._drive_scale_dl0(c, state)[:, None, :]
         return P, J, np.concatenate([Js, Jc], axis=2)
 
     def drive_scale_sensitivity(self, commands, start_state: PlayState | None = None):
@@ -291,6 +292,11 @@ class ElastostaticModel:
         state = self.home_state() if start_state is None else start_state
         l0, D, _ = self.free_lengths(c, state)
         P, J = self.sensitivity_at(l0, D)
+        m = self.m
+        return P, J, J[:, :, 2 * m : 3 * m] * self._drive_scale_dl0(c, state)[:, None, :]
+
+    def _drive_scale_dl0(self, c: np.ndarray, state: PlayState) -> np.ndarray:
+        """d l0 / d s (n, m) through the play operator (see :meth:`drive_scale_sensitivity`)."""
         cp = self.drive_commands(c)
         b = self.friction_half_width_mm
         dc = c - self.mechanism.home_command_mm
@@ -302,8 +308,7 @@ class ElastostaticModel:
             dg = np.where(slid, dc[k], dg)
             g = np.minimum(np.maximum(g, cp[k] - b), cp[k] + b)
             dl0[k] = dg
-        m = self.m
-        return P, J, J[:, :, 2 * m : 3 * m] * dl0[:, None, :]
+        return dl0
 
     def equilibrium(self, commands, start_state: PlayState | None = None, P0=None):
         """The :class:`cdpm_env.model.statics.Equilibrium` of each command, in execution order."""
@@ -790,7 +795,7 @@ class _Coordinates:
         return np.where(self.ea, np.log(self.ea_nom / np.where(self.ea, np.maximum(x, 1e-9), 1.0)), x)
 
 
-def _solve(resid, jac, coords: _Coordinates, xi0, shifts, loss, max_nfev):
+def _solve(resid, jac, coords: _Coordinates, xi0, shifts, loss, max_nfev, tol=1e-15):
     """Least squares from each start xi0 (+ a common log-compliance shift); the lowest cost
     wins. A robust ``loss`` (scipy's trust-region reflective, which supports it) then restarts
     from the least-squares solution."""
@@ -799,8 +804,8 @@ def _solve(resid, jac, coords: _Coordinates, xi0, shifts, loss, max_nfev):
     fj = lambda xi: jac(coords.nat(xi)) * coords.dnat(xi)[None, :]
     for shift in shifts:
         cand = least_squares(f, np.where(coords.ea, xi0 + shift, xi0), jac=fj,
-                             x_scale=coords.scale, method="lm", ftol=1e-15, xtol=1e-15,
-                             gtol=1e-15, max_nfev=max_nfev)
+                             x_scale=coords.scale, method="lm", ftol=tol, xtol=tol,
+                             gtol=tol, max_nfev=max_nfev)
         nfev += int(cand.nfev)
         if sol is None or cand.cost < sol.cost - 1e-12 * max(1.0, sol.cost):
             sol = cand
@@ -844,6 +849,7 @@ def identify_elastostatic(
     weak_threshold: float = WEAK_THRESHOLD,
     loss: str = "linear",
     multistart: bool = True,
+    tol: float = 1e-15,
 ) -> ElastostaticIdentification:
     """Identify the elastostatic model from measured positions of commands executed in order.
 
@@ -863,6 +869,7 @@ def identify_elastostatic(
         (``"huber"``, ``"soft_l1"``, ``"cauchy"``) against sensor outliers, on the whitened rows
         with the scale ``ROBUST_F_SCALE`` sigma.
     multistart : start from several common EA scales (``STIFFNESS_STARTS``); False: one start.
+    tol : ftol = xtol = gtol of Levenberg-Marquardt (looser for the held-out folds).
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
@@ -908,7 +915,7 @@ def identify_elastostatic(
     # The weakest direction is a common EA scale, along which the cost has a second basin at
     # low EA: start from several common stiffness scales and keep the lowest cost.
     shifts = STIFFNESS_STARTS if (coords.ea.any() and multistart) else (0.0,)
-    sol, nfev = _solve(resid, jac, coords, coords.xi_of(x0), shifts, loss, max_nfev)
+    sol, nfev = _solve(resid, jac, coords, coords.xi_of(x0), shifts, loss, max_nfev, tol)
     x = coords.nat(sol.x)
     model = model_of(x)
     Jw = jac(x)

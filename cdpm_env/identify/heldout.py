@@ -39,6 +39,9 @@ from cdpm_env.identify.elastostatic import (
 
 DEFAULT_FOLDS = 5
 DEFAULT_ALPHA = 0.01
+#: the folds' solver tolerance: each starts at the full-data solution, a few steps away; the
+#: statistic changes by far less than its own spread (sqrt(4N)) at this tolerance
+FOLD_TOL = 1e-8
 #: nested candidates, narrow to wide
 CANDIDATES = (DEFAULT_FIT, COMPLIANT_FIT, WIDE_FIT)
 
@@ -110,7 +113,7 @@ def heldout_check(mechanism, commands, measured, identification: ElastostaticIde
         y_fit[held] = np.nan
         fold = identify_elastostatic(mechanism, c, y_fit, fit=identification.fit,
                                      initial=identification.model, multistart=False,
-                                     **identify_kwargs)
+                                     tol=FOLD_TOL, **identify_kwargs)
         r = y[held] - fold.model.predict(c, state)[held]
         v = sigma**2 + fold.prediction_std(c, state)[held] ** 2 / 2.0
         stat += float(np.sum(r**2 / v[:, None]))
