@@ -210,7 +210,8 @@ def run_cell(spec: CellSpec) -> dict:
         **spec.to_dict(),
         "atp_mm": atp,
         "atp_true_mm": float(metrics.path_accuracy(targets, true)),
-        "rtp_mm": float(metrics.path_repeatability(measured)) if spec.n_runs > 1 else float("nan"),
+        "rtp_mm": float(metrics.path_repeatability(measured))
+        if spec.n_runs > 1 and not np.isnan(measured).any() else float("nan"),
         "mean_error_mm": float(metrics.mean_error(errors)),
         "max_error_mm": float(stats.max_mm),
         "variance_mm2": float(stats.variance_mm2),
