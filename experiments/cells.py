@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cdpm_env.compensation.layers import CommandLayer, GeometricCompensation, GridIDWCompensation
+from cdpm_env.compensation.reports import layer_reports
 from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task import metrics
@@ -108,8 +109,14 @@ def build_env(spec: CellSpec, method=None):
         from cdpm_env.compensation.elastostatic_layer import ElastostaticCompensation
 
         layered = ElastostaticCompensation(env, n_points=spec.best_points)
-    if method.grid_mm is not None:
-        layered = GridIDWCompensation(layered, grid_mm=method.grid_mm)
+    elif method.base == "ilc":
+        from cdpm_env.compensation.ilc import DEFAULT_RUNS, ILCCompensation
+
+        layered = ILCCompensation(env, DEFAULT_RUNS)
+    for prefix, param in method.layers:
+        if prefix == method.agent:
+            continue  # a residual agent is trained on the chain below it (run_cell)
+        layered = LAYER_BUILDERS[prefix](layered, param, spec)
     return env, layered
 
 
@@ -117,6 +124,27 @@ def chain_reports(layered) -> tuple:
     """The compensator layers' reports (:class:`cdpm_env.compensation.layers.LayerReport`),
     innermost first; none for a bare env."""
     return layered.chain_reports() if isinstance(layered, CommandLayer) else ()
+
+
+def _gp_layer(layered, param, spec):
+    from cdpm_env.compensation.gp_residual import DEFAULT_ACTIVE_BUDGET, GPResidualCompensation
+
+    budget = DEFAULT_ACTIVE_BUDGET if param is None else int(param)
+    return GPResidualCompensation(layered, budget, eval_runs=spec.n_runs, seed=spec.seed)
+
+
+def _ilc_layer(layered, param, spec):
+    from cdpm_env.compensation.ilc import DEFAULT_RUNS, ILCCompensation
+
+    return ILCCompensation(layered, DEFAULT_RUNS if param is None else int(param))
+
+
+#: how each layer of the method registry (experiments.methods.LAYERS) is built on the chain
+LAYER_BUILDERS = {
+    "idw": lambda layered, param, spec: GridIDWCompensation(layered, grid_mm=param),
+    "gp": _gp_layer,
+    "ilc": _ilc_layer,
+}
 
 
 def mean_history(reports) -> list[float] | None:
@@ -202,7 +230,8 @@ def run_cell(spec: CellSpec) -> dict:
         **spec.to_dict(),
         "atp_mm": atp,
         "atp_true_mm": float(metrics.path_accuracy(targets, true)),
-        "rtp_mm": float(metrics.path_repeatability(measured)) if spec.n_runs > 1 else float("nan"),
+        "rtp_mm": float(metrics.path_repeatability(measured))
+        if spec.n_runs > 1 and not np.isnan(measured).any() else float("nan"),
         "mean_error_mm": float(metrics.mean_error(errors)),
         "max_error_mm": float(stats.max_mm),
         "variance_mm2": float(stats.variance_mm2),
@@ -214,6 +243,7 @@ def run_cell(spec: CellSpec) -> dict:
         "errors_xy_mm": errors.tolist(),
         "tensions_N": tensions.tolist(),
     }
+    record.update(layer_reports(layered))
     history = mean_history(reports)
     if history is not None:
         record["history"] = history

@@ -11,6 +11,7 @@ Kinds of base method:
 - ``identification``: a compensator that identifies a model from rig measurements and inverts it;
 - ``optimiser``: identification as ``geometric``, then a per-point correction found by a black-box
   optimiser of :mod:`optimizers` (budget: objective evaluations per target);
+- ``learning``: learns the repeated trajectory itself from runs of it (iterative learning control);
 - ``direct``: ``direct-<optimizer>``, no model: per-target commands tuned on the rig itself by an
   optimiser of :mod:`optimizers`, every evaluation a rig measurement
   (:class:`cdpm_env.compensation.direct.DirectTuning`; budget: measurements per target);
@@ -24,6 +25,8 @@ Layers: ``+idw<G>`` (grid IDW) and the agent layers ``+ppo``, ``+sac``, ``+td3``
 ``best+sac``), trained and scored as an ``agent`` method, with actions of at most
 ``RESIDUAL_MAX_CORRECTION_MM``. An agent layer is the last layer, and does not go on top of
 ``+idw`` (the grid is measured around one trajectory; the training paths change every episode).
+``+gp<N>`` (a Gaussian-process residual with at most N active measurements) and ``+ilc<N>`` (N
+runs of iterative learning control) go on top of any compensator.
 """
 
 from __future__ import annotations
@@ -116,6 +119,10 @@ _BASES = (
                "identification (stretch, gravity, pretension, friction direction) from planned "
                "measurements, direction-aware compensation", 40, "planned poses"),
     *(_direct(name) for name in DIRECT_OPTIMIZERS),
+    BaseMethod("ilc", "learning", "iterative learning control of the repeated trajectory from the "
+               "nominal command: 3 runs, every point measured, u += L e / k with L the design's "
+               "cable-length Jacobian (cdpm_env.compensation.ilc)", 3, "trajectory runs"),
+
 )
 REGISTRY: dict[str, BaseMethod] = {m.name: m for m in _BASES}
 LAYERS: dict[str, Layer] = {
@@ -126,6 +133,15 @@ LAYERS: dict[str, Layer] = {
                    f"actions of at most {RESIDUAL_MAX_CORRECTION_MM:g} mm (trained as the "
                    f"'{algo}' method)", "")
        for algo in AGENT_ALGOS},
+    "gp": Layer("gp", "Gaussian-process residual of the method below over the workspace, from its "
+                "calibration residuals plus active measurements along the trajectory where the "
+                "predicted std is largest, until the predicted 95 % AT_p bound is <= 0.3 mm; "
+                "with a chi-square self-check (cdpm_env.compensation.gp_residual)",
+                "at most N active measurements (default 20)"),
+    "ilc": Layer("ilc", "iterative learning control: N runs of the trajectory, every point "
+                 "measured, feed-forward u += L e with L the identified Jacobian "
+                 "(cdpm_env.compensation.ilc)", "N runs (default 3)"),
+
 }
 # every optimiser is a method; bo only as direct-bo (a GP on 3000 model evaluations per target
 # would cost minutes per target for a problem the others solve exactly)
@@ -227,6 +243,8 @@ def parse_method(name: str) -> MethodSpec:
             raise _unknown(name)
         param = float(m.group("param")) if m.group("param") is not None else None
         prefix = m.group("prefix")
+        if prefix in ("gp", "ilc") and param is not None and param != int(param):
+            raise ValueError(f"method {name!r}: +{prefix} takes a whole number")
         if prefix == "idw" and (param is None or param <= 0):
             raise ValueError(f"method {name!r}: the grid size must be > 0")
         if prefix in AGENT_ALGOS:

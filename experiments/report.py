@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import agent_plots, plotting, stats
+from experiments import agent_plots, compensation_plots, plotting, stats
 from experiments.cache import atomic_write
 from experiments.plotting import figure, fmt_number, fmt_pvalue, save_figure
 
@@ -350,6 +350,8 @@ def make_plots(records: Sequence[Mapping], out_dir, summary: Mapping | None = No
                 p = render_rig(records, out_dir / f"rig{tag}_{tt}.png", best, scenario=scn,
                                trajectory=traj, seed=seed)
                 files += [p] if p else []
+        files += compensation_plots.make_plots(records, out_dir, scenario=scn, trajectory=main,
+                                               tag=tag, figure=plotting.figure, save=plotting.save_figure)
     return files
 
 

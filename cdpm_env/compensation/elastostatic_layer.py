@@ -7,7 +7,11 @@
 2. resets the rig to the home pose and executes the planned poses' nominal commands in the
    planned order, measuring each (``n_points`` counted measurements, nothing else);
 3. identifies the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`:
-   exit points, zero lengths, EA, friction play of every cable, with the default prior).
+   exit points, zero lengths, EA, friction play of every cable, with the default prior); with
+   ``model_selection=True`` (default) it also fits the wider model with the drive scale errors
+   and keeps the one of least BIC, then runs the held-out chi-square self-check
+   (:func:`cdpm_env.identify.heldout.select_model`). A failed check is reported in
+   ``self.report``, ``info["compensation_report"]`` and a ``ModelCheckWarning``: never silently.
 
 ``command_for(points)`` then returns the model's direction-aware commands for the points *in the
 order given*, starting from the rig's home state (delta = 0 at ``rig.home_command_mm``, which is
@@ -18,16 +22,19 @@ executed in that order from a reset rig - exactly what the env does after ``rese
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 
-from cdpm_env.compensation.layers import CommandLayer, LayerCommands, _has_command_layer
+from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
 from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     DEFAULT_MIN_TENSION_N,
     ElastostaticModel,
     identify_elastostatic,
 )
+from cdpm_env.identify.heldout import CANDIDATES, ModelCheckWarning, select_model
 from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_measurements
 from cdpm_env.model.friction import PlayState
 
@@ -98,7 +105,8 @@ class ElastostaticCompensation(CommandLayer):
         noise_sigma_mm: float | None = None,
         pulley_radius_mm: float | None = None,
         tension_reference: str = "calibration",
-        calibrations: dict | None = None,
+        model_selection: bool = True,
+        loss: str = "linear",
     ) -> None:
         if tension_reference not in TENSION_REFERENCES:
             raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
@@ -106,7 +114,7 @@ class ElastostaticCompensation(CommandLayer):
         self.tension_reference = tension_reference
         if _has_command_layer(env):
             raise ValueError("ElastostaticCompensation must be the innermost compensator layer")
-        super().__init__(env, calibrations)
+        super().__init__(env)
         if int(n_points) < 1:
             raise ValueError(f"n_points must be >= 1, got {n_points}")
         base = env.unwrapped
@@ -125,17 +133,14 @@ class ElastostaticCompensation(CommandLayer):
         self.pulley_radius_mm = float(
             sc.mechanism.pulley_radius_mm if pulley_radius_mm is None else pulley_radius_mm
         )
+        self.model_selection = bool(model_selection)
+        self.loss = loss
+        self.selection = None
+        self.report: dict = {}
         self.plan = None
-
-    @property
-    def identification(self):
-        """The identification of the current rig (None before the first reset)."""
-        return None if self.calibration is None else self.calibration.state[0]
-
-    @property
-    def model(self) -> ElastostaticModel | None:
-        """The identified model of the current rig (None before the first reset)."""
-        return None if self.calibration is None else self.calibration.state[0].model
+        self.identification = None
+        self.model = None
+        self._cache: dict = {}
 
     def make_plan(self):
         """The measurement plan (computed once; it depends only on the nominal mechanism)."""
@@ -152,34 +157,71 @@ class ElastostaticCompensation(CommandLayer):
             )
         return self.plan
 
-    def measure(self, rig, targets_mm: np.ndarray, state):
-        """Measure the planned poses from the home pose and identify; state (identification,
-        home command)."""
-        if state is not None:
-            return state
+    def calibrate(self, rig) -> None:
         plan = self.make_plan()
         rig.reset()
         res = rig.execute(plan.commands_mm)
-        identification = identify_elastostatic(
-            rig.mechanism,
-            plan.commands_mm,
-            res.measured_mm,
-            prior=self.prior,
-            fit=self.fit,
-            noise_sigma_mm=self.noise_sigma_mm,
-            pulley_radius_mm=self.pulley_radius_mm,
-            start_state=PlayState.at(rig.home_command_mm),
-        )
-        return identification, np.array(rig.home_command_mm)
+        kw = {"prior": self.prior, "noise_sigma_mm": self.noise_sigma_mm,
+                  "pulley_radius_mm": self.pulley_radius_mm,
+                  "start_state": PlayState.at(rig.home_command_mm), "loss": self.loss}
+        if self.model_selection:
+            candidates = (self.fit,) + tuple(c for c in CANDIDATES[1:] if set(c) > set(self.fit))
+            self.selection = select_model(rig.mechanism, plan.commands_mm, res.measured_mm,
+                                          candidates=candidates, **kw)
+            self.identification = self.selection.identification
+            self.report = {"layer": "best", **self.selection.to_mapping()}
+            if not self.selection.check.passed:
+                self.report["warning"] = "best: " + self.selection.check.message
+                warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
+        else:
+            self.identification = identify_elastostatic(
+                rig.mechanism, plan.commands_mm, res.measured_mm, fit=self.fit, **kw)
+            self.report = {"layer": "best", "fit": list(self.fit),
+                           "dropped": self.identification.n_dropped}
+        self.model = self.identification.model
+        self._home = np.array(rig.home_command_mm)
+        self._calibration = (np.array(plan.commands_mm), np.array(res.measured_mm))
+        self._cache = {}
 
-    def state_evaluations(self, state) -> int:
-        return int(state[0].nfev)
+    def residual_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """What the identified model leaves at the calibration poses: the model's predicted
+        positions (n, 2) of the executed commands and measured - predicted (n, 2), sensor
+        dropouts (NaN rows) left out. For a residual layer on top (``+gp``)."""
+        if self.model is None:
+            raise RuntimeError("ElastostaticCompensation: call reset() first (it calibrates)")
+        commands, measured = self._calibration
+        predicted = self.model.predict(commands, PlayState.at(self._home))
+        ok = np.all(np.isfinite(measured), axis=1)
+        return predicted[ok], (measured - predicted)[ok]
 
-    def compute(self, points_mm: np.ndarray, state) -> LayerCommands:
-        identification, home = state
-        return LayerCommands(compensated_commands(
-            identification.model, points_mm, PlayState.at(home),
-            tension_reference=self.tension_reference, min_tension_N=self.min_tension_N,
-        ), evaluations=0)
+    def command_for(self, points_mm: np.ndarray) -> np.ndarray:
+        if self.model is None:
+            raise RuntimeError("ElastostaticCompensation: call reset() first (it calibrates)")
+        pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        key = pts.tobytes()
+        if key not in self._cache:
+            self._cache[key] = compensated_commands(
+                self.model, pts, PlayState.at(self._home),
+                tension_reference=self.tension_reference, min_tension_N=self.min_tension_N,
+            )
+        return self._cache[key].copy()
+
+    def prediction_covariance_mm2(self, points_mm) -> np.ndarray:
+        """Linearised covariance (n, 2, n, 2) of the identified model's position error at its
+        commands for the points (in the order given, from home): J C J^T with J = dP/dx of the
+        fitted coordinates and C their covariance. The prior of what the model gets wrong
+        because its parameters are estimated (``+gp`` adds it to its residual uncertainty)."""
+        from cdpm_env.identify.elastostatic import fitted_jacobian
+
+        ident = self.identification
+        c = self.command_for(points_mm)
+        _, Jx = fitted_jacobian(ident.model, ident.parameter_map, c, PlayState.at(self._home))
+        return np.einsum("nik,kl,pjl->nipj", Jx, ident.covariance, Jx)
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        info["compensation_report"] = self.report
+        return obs, info
+
 
 __all__ = ["ElastostaticCompensation", "compensated_commands"]

@@ -58,12 +58,20 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from cdpm_env import validation
-from cdpm_env.model.cables import PulleyLayout, cable_geometry
+from cdpm_env.model.cables import LinearElasticLaw, PulleyLayout, cable_geometry
 from cdpm_env.model.friction import PlayState, play_operator_with_derivative
 from cdpm_env.model.mechanism import Mechanism
 from cdpm_env.model.statics import solve_equilibrium
 
-GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common")
+GROUPS = ("anchors", "zero_length", "EA", "EA_common", "friction", "friction_common",
+          "drive_scale", "compliance")
+#: the wider models of the model selection: the default plus series compliances (frame,
+#: routing), plus the drive scale errors
+COMPLIANT_FIT = ("anchors", "zero_length", "EA", "friction", "compliance")
+WIDE_FIT = ("anchors", "zero_length", "EA", "friction", "compliance", "drive_scale")
+LOSSES = ("linear", "huber", "soft_l1", "cauchy")
+#: robust losses act on whitened residuals: a residual beyond this many sigma is down-weighted
+ROBUST_F_SCALE = 3.0
 DEFAULT_FIT = ("anchors", "zero_length", "EA", "friction")
 DEFAULT_MIN_TENSION_N = 5.0
 #: singular value (noise sigmas per prior sigma) below which the data are weaker than the prior
@@ -97,6 +105,15 @@ class ElastostaticModel:
     EA_N : (m,) cable stiffness.
     friction_half_width_mm : (m,) play half width b_i >= 0.
     pulley_radius_mm : fixed, known pulley radius.
+    drive_scale : (m,) relative length-scale error s_i of each drive (a drum-radius error, the
+        cosine error of a misaligned guide, an encoder scale error): the drive moves the cable
+        by (1 + s_i) times the commanded change from the home command, c' = c_h + (1 + s)(c - c_h),
+        and the play operator and the cable see c'. Not part of ``theta`` (default 0: exactly
+        the model without it).
+    series_compliance_mm_per_N : (m,) compliance c_i >= 0 in series with each cable: the elastic
+        routing between drive and exit pulley (L_r / EA) and the frame at the exit point
+        (1 / k_frame), T = (lambda - l0) / (l0 / EA + c) (:class:`LinearElasticLaw`). Not part
+        of ``theta`` (default 0).
     """
 
     mechanism: Mechanism
@@ -105,6 +122,8 @@ class ElastostaticModel:
     EA_N: np.ndarray
     friction_half_width_mm: np.ndarray
     pulley_radius_mm: float = 0.0
+    drive_scale: np.ndarray = 0.0
+    series_compliance_mm_per_N: np.ndarray = 0.0
 
     def __post_init__(self) -> None:
         m = self.mechanism.m
@@ -113,6 +132,8 @@ class ElastostaticModel:
             "zero_length_mm": (m,),
             "EA_N": (m,),
             "friction_half_width_mm": (m,),
+            "drive_scale": (m,),
+            "series_compliance_mm_per_N": (m,),
         }
         for k, shape in shapes.items():
             a = np.array(np.broadcast_to(np.asarray(getattr(self, k), dtype=np.float64), shape))
@@ -124,6 +145,10 @@ class ElastostaticModel:
             raise ValueError("EA_N must be > 0")
         if np.any(self.friction_half_width_mm < 0):
             raise ValueError("friction_half_width_mm must be >= 0")
+        if np.any(np.abs(self.drive_scale) >= 0.5):
+            raise ValueError("drive_scale must be in (-0.5, 0.5)")
+        if np.any(self.series_compliance_mm_per_N < 0):
+            raise ValueError("series_compliance_mm_per_N must be >= 0")
         r = float(self.pulley_radius_mm)
         if not np.isfinite(r) or r < 0:
             raise ValueError(f"pulley_radius_mm must be finite and >= 0, got {r}")
@@ -182,7 +207,47 @@ class ElastostaticModel:
             th[3 * m : 4 * m],
             th[4 * m :],
             self.pulley_radius_mm,
+            self.drive_scale,
+            self.series_compliance_mm_per_N,
         )
+
+    def with_drive_scale(self, drive_scale) -> ElastostaticModel:
+        """The same model with another drive scale error (m,)."""
+        return self.with_extras(np.concatenate(
+            [np.broadcast_to(drive_scale, (self.m,)), self.series_compliance_mm_per_N]))
+
+    @property
+    def extras(self) -> np.ndarray:
+        """The parameters outside theta, (2m,): [drive scales, series compliances]."""
+        return np.concatenate([self.drive_scale, self.series_compliance_mm_per_N])
+
+    def with_extras(self, extras) -> ElastostaticModel:
+        e = np.asarray(extras, dtype=np.float64).reshape(2 * self.m)
+        return ElastostaticModel(self.mechanism, self.anchors_mm, self.zero_length_mm, self.EA_N,
+                                 self.friction_half_width_mm, self.pulley_radius_mm,
+                                 e[: self.m], e[self.m :])
+
+    @property
+    def has_compliance(self) -> bool:
+        return bool(np.any(self.series_compliance_mm_per_N != 0.0))
+
+    @property
+    def law(self):
+        """The cables' tension law for the statics (None: the plain law T = EA/l0 (lambda - l0))."""
+        if not self.has_compliance:
+            return None
+        return LinearElasticLaw(self.series_compliance_mm_per_N)
+
+    @property
+    def has_drive_scale(self) -> bool:
+        return bool(np.any(self.drive_scale != 0.0))
+
+    def drive_commands(self, commands: np.ndarray) -> np.ndarray:
+        """What the drives really do, c' = c_h + (1 + s)(c - c_h) (c itself when s = 0)."""
+        if not self.has_drive_scale:
+            return commands
+        ch = self.mechanism.home_command_mm
+        return ch + (1.0 + self.drive_scale) * (commands - ch)
 
     def home_state(self) -> PlayState:
         return home_state(self.mechanism)
@@ -193,16 +258,57 @@ class ElastostaticModel:
     # -- forward --------------------------------------------------------------------------------
     def free_lengths(self, commands, start_state: PlayState | None = None):
         """``l0 = c + dl + delta`` (n, m), d delta / d b (n, m) and the end state."""
-        c = self._commands(commands)
+        c = self.drive_commands(self._commands(commands))
         state = self.home_state() if start_state is None else start_state
         delta, D, end = play_operator_with_derivative(c, self.friction_half_width_mm, state)
         return c + self.zero_length_mm + delta, D, end
+
+    def extended_sensitivity(self, commands, start_state: PlayState | None = None):
+        """Positions (n, 2), dP/dtheta (n, 2, 5m) and dP/d extras (n, 2, 2m): the drive scales
+        (as :meth:`drive_scale_sensitivity`) and the series compliances,
+        dF/dc_i = -k_i T_i u_i (module docstring's sign convention)."""
+        c = self._commands(commands)
+        state = self.home_state() if start_state is None else start_state
+        l0, D, _ = self.free_lengths(c, state)
+        P, J, Jc = self.sensitivity_at(l0, D, compliance=True)
+        m = self.m
+        Js = J[:, :, 2 * m : 3 * m] * self._drive_scale_dl0(c, state)[:, None, :]
+        return P, J, np.concatenate([Js, Jc], axis=2)
+
+    def drive_scale_sensitivity(self, commands, start_state: PlayState | None = None):
+        """Positions (n, 2), dP/dtheta (n, 2, 5m) and dP/ds (n, 2, m) w.r.t. the drive scales.
+
+        dl0_i/ds_i is the derivative of the play output g = c' + delta along the sequence:
+        g_k = clip(g_{k-1}, c'_k - b, c'_k + b), so dg_k/ds = dc'_k/ds = c_k - c_h where the
+        pulley slid (clipped) and dg_{k-1}/ds where it stuck; dP/dl0 = dP/d dl."""
+        c = self._commands(commands)
+        state = self.home_state() if start_state is None else start_state
+        l0, D, _ = self.free_lengths(c, state)
+        P, J = self.sensitivity_at(l0, D)
+        m = self.m
+        return P, J, J[:, :, 2 * m : 3 * m] * self._drive_scale_dl0(c, state)[:, None, :]
+
+    def _drive_scale_dl0(self, c: np.ndarray, state: PlayState) -> np.ndarray:
+        """d l0 / d s (n, m) through the play operator (see :meth:`drive_scale_sensitivity`)."""
+        cp = self.drive_commands(c)
+        b = self.friction_half_width_mm
+        dc = c - self.mechanism.home_command_mm
+        g = state.last_command_mm + state.delta_mm
+        dg = np.zeros(self.m)
+        dl0 = np.empty_like(c)
+        for k in range(c.shape[0]):
+            slid = (g < cp[k] - b) | (g > cp[k] + b)
+            dg = np.where(slid, dc[k], dg)
+            g = np.minimum(np.maximum(g, cp[k] - b), cp[k] + b)
+            dl0[k] = dg
+        return dl0
 
     def equilibrium(self, commands, start_state: PlayState | None = None, P0=None):
         """The :class:`cdpm_env.model.statics.Equilibrium` of each command, in execution order."""
         l0, _, _ = self.free_lengths(commands, start_state)
         return solve_equilibrium(
-            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, P0=P0
+            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, P0=P0,
+            law=self.law,
         )
 
     def predict(self, commands, start_state: PlayState | None = None) -> np.ndarray:
@@ -220,10 +326,15 @@ class ElastostaticModel:
         l0, D, _ = self.free_lengths(commands, start_state)
         return self.sensitivity_at(l0, D)
 
-    def sensitivity_at(self, l0: np.ndarray, D: np.ndarray):
-        """:meth:`sensitivity` for given free lengths l0 (n, m) and d l0 / d b = D (n, m)."""
+    def sensitivity_at(self, l0: np.ndarray, D: np.ndarray, compliance: bool = False):
+        """:meth:`sensitivity` for given free lengths l0 (n, m) and d l0 / d b = D (n, m);
+        with ``compliance`` also dP/dc (n, 2, m) of the series compliances.
+
+        With a series compliance c the cable law is T = k (lambda - l0), k = 1 / (l0/EA + c):
+        dT/dlambda = k, dT/dl0 = -k (1 + T/EA), dT/dEA = k T l0 / EA^2, dT/dc = -k T (which
+        reduce to EA/l0, -EA lambda/l0^2, T/EA, . at c = 0)."""
         eq = solve_equilibrium(
-            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm
+            self.anchors_mm, l0, self.EA_N, self.weight_N, self.pulley_radius_mm, law=self.law
         )
         P = eq.position_mm
         lay = PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm)
@@ -234,16 +345,24 @@ class ElastostaticModel:
         EA = self.EA_N
         uu = u[..., :, None] * u[..., None, :]
         eye = np.eye(2)
-        Hi = (EA / l0)[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+        if self.has_compliance:
+            k = 1.0 / (l0 / EA + self.series_compliance_mm_per_N)
+            Hi = k[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+            dF_dl0 = -(k * (1.0 + T / EA) * taut)[..., None] * u
+            dF_dEA = (k * T * l0 / EA**2)[..., None] * u
+        else:
+            k = EA / l0
+            Hi = (EA / l0)[..., None, None] * uu + (T / t)[..., None, None] * (eye - uu)
+            dF_dl0 = -(EA * lam / l0**2 * taut)[..., None] * u  # (n, m, 2)
+            dF_dEA = (T / EA)[..., None] * u
         Hi *= taut[..., None, None]
         H = Hi.sum(axis=1)
-        dF_dl0 = -(EA * lam / l0**2 * taut)[..., None] * u  # (n, m, 2)
         G = np.zeros((n, 2, 5 * m))
         if self.pulley_radius_mm == 0.0:
             for i in range(m):
                 G[:, :, 2 * i : 2 * i + 2] = Hi[:, i]
         G[:, :, 2 * m : 3 * m] = np.transpose(dF_dl0, (0, 2, 1))
-        G[:, :, 3 * m : 4 * m] = np.transpose((T / EA)[..., None] * u, (0, 2, 1))
+        G[:, :, 3 * m : 4 * m] = np.transpose(dF_dEA, (0, 2, 1))
         G[:, :, 4 * m :] = np.transpose(dF_dl0 * D[..., None], (0, 2, 1))
         J = np.linalg.solve(H, G)
         if self.pulley_radius_mm > 0.0:
@@ -255,10 +374,14 @@ class ElastostaticModel:
                     a[j] += s * h
                     cols.append(
                         solve_equilibrium(
-                            a.reshape(m, 2), l0, EA, self.weight_N, self.pulley_radius_mm, P0=P
+                            a.reshape(m, 2), l0, EA, self.weight_N, self.pulley_radius_mm, P0=P,
+                            law=self.law,
                         ).position_mm
                     )
                 J[:, :, j] = (cols[0] - cols[1]) / (2 * h)
+        if compliance:
+            Gc = np.transpose(-(k * T * taut)[..., None] * u, (0, 2, 1))
+            return P, J, np.linalg.solve(H, Gc)
         return P, J
 
     # -- inverse --------------------------------------------------------------------------------
@@ -306,10 +429,14 @@ class ElastostaticModel:
         P = validation.as_points(targets_mm, "targets_mm")
         T = self.tensions_for(P, pretension_N, min_tension_N, reference_tensions_N)
         lam, _, _ = cable_geometry(PulleyLayout.build(self.anchors_mm, self.pulley_radius_mm), P)
-        l0 = lam / (1.0 + T / self.EA_N)
+        l0 = (lam - T * self.series_compliance_mm_per_N) / (1.0 + T / self.EA_N)
         s = l0 - self.zero_length_mm
-        return invert_play(s, self.friction_half_width_mm,
-                           self.home_state() if start_state is None else start_state)
+        cp = invert_play(s, self.friction_half_width_mm,
+                         self.home_state() if start_state is None else start_state)
+        if not self.has_drive_scale:
+            return cp
+        ch = self.mechanism.home_command_mm
+        return ch + (cp - ch) / (1.0 + self.drive_scale)
 
 
 def invert_play(effective_mm: np.ndarray, half_width: np.ndarray, state: PlayState) -> np.ndarray:
@@ -375,6 +502,15 @@ class ElastostaticPrior:
     EA_rel_sigma: float = 0.2
     friction_mean_mm: float = 0.3
     friction_sigma_mm: float = 0.5
+    #: drive scale errors s ~ N(0, 1 %): a guide 8 degrees out of line, or a drum radius 1 % off
+    drive_scale_sigma: float = 0.01
+    #: series compliance c >= 0 ~ N(0, 0.5 mm/N) truncated: 1.5 m of routing of a 5 kN cable is
+    #: 0.3 mm/N, an exit point on a 30 N/mm profile frame 0.03 mm/N
+    compliance_sigma_mm_per_N: float = 0.5
+
+    def sigma_extras(self, m: int) -> np.ndarray:
+        return np.concatenate([np.full(m, self.drive_scale_sigma),
+                               np.full(m, self.compliance_sigma_mm_per_N)])
 
     def mean_model(self, mechanism: Mechanism, pulley_radius_mm: float = 0.0) -> ElastostaticModel:
         return ElastostaticModel.nominal(mechanism, pulley_radius_mm, self.friction_mean_mm)
@@ -411,6 +547,7 @@ class ParameterMap:
     G: np.ndarray  # (5m, k)
     names: tuple  # k names of x
     groups: tuple  # k group names
+    S: np.ndarray | None = None  # (2m, k): x -> extras [drive scales, compliances] (None: none)
 
     @classmethod
     def build(cls, m: int, fit) -> ParameterMap:
@@ -448,7 +585,33 @@ class ParameterMap:
                 names.append(f"{label}_common")
                 groups.append(grp + "_common")
         G = np.array(cols).T if cols else np.zeros((5 * m, 0))
-        return cls(fit, G, tuple(names), tuple(groups))
+        S = None
+        for grp, off, label in (("compliance", m, "c"), ("drive_scale", 0, "s")):
+            if grp in fit:
+                k0 = G.shape[1]
+                G = np.hstack([G, np.zeros((5 * m, m))])
+                block = np.zeros((2 * m, m))
+                block[off : off + m] = np.eye(m)
+                S = np.hstack([np.zeros((2 * m, k0)) if S is None else S, block])
+                names += [f"{label}{i + 1}" for i in range(m)]
+                groups += [grp] * m
+        if S is not None and S.shape[1] < G.shape[1]:
+            S = np.hstack([np.zeros((2 * m, G.shape[1] - S.shape[1])), S])
+        return cls(fit, G, tuple(names), tuple(groups), S)
+
+    def x_of_extras(self, extras) -> np.ndarray:
+        """The fitted coordinates' share of an extras vector (2m,) (0 if none is fitted)."""
+        if self.S is None:
+            return np.zeros(self.G.shape[1])
+        return self.S.T @ np.asarray(extras, dtype=np.float64)
+
+    def extras_of(self, x, base_extras) -> np.ndarray:
+        """The extras (2m,) of fitted coordinates x, the unfitted ones from ``base_extras``."""
+        base = np.asarray(base_extras, dtype=np.float64)
+        if self.S is None:
+            return base
+        fitted = np.any(self.S != 0, axis=1)
+        return np.where(fitted, self.S @ x, base)
 
     def base(self, theta_fixed: np.ndarray) -> np.ndarray:
         """theta with the fitted entries zeroed (the fixed part)."""
@@ -495,6 +658,34 @@ class ElastostaticIdentification:
     fit: tuple
     noise_sigma_mm: float
     parameter_map: ParameterMap = field(repr=False)
+    #: whitened data chi-square sum ((measured - predicted) / sigma)^2 and the rows it is over
+    chi2: float = float("nan")
+    n_dropped: int = 0
+    loss: str = "linear"
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self.names)
+
+    @property
+    def bic(self) -> float:
+        """Bayesian information criterion chi^2 + k ln(2N) of the data rows (Schwarz 1978)."""
+        return float(self.chi2 + self.n_parameters * np.log(2 * self.n_measurements))
+
+    def prediction_std(self, commands, start_state: PlayState | None = None) -> np.ndarray:
+        """Radial standard deviation (n,) mm of the predicted positions of ``commands``."""
+        Jx = fitted_jacobian(self.model, self.parameter_map, commands, start_state)[1]
+        C = np.einsum("nik,kl,njl->nij", Jx, self.covariance, Jx)
+        return np.sqrt(np.maximum(C[:, 0, 0] + C[:, 1, 1], 0.0))
+
+
+def fitted_jacobian(model: ElastostaticModel, pmap: ParameterMap, commands, start_state):
+    """Positions (n, 2) and dP/dx (n, 2, k) w.r.t. the fitted coordinates."""
+    if pmap.S is None:
+        P, J = model.sensitivity(commands, start_state)
+        return P, J @ pmap.G
+    P, J, Je = model.extended_sensitivity(commands, start_state)
+    return P, J @ pmap.G + Je @ pmap.S
 
 
 def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism,
@@ -515,7 +706,8 @@ def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism
             normal = -uy * v[jx] + ux * v[jy]
             terms.append((along, i, "exit point along its cable"))
             terms.append((normal, i, "exit point normal to its cable"))
-    labels = {"dl": "zero length", "EA": "EA", "b": "friction"}
+    labels = {"dl": "zero length", "EA": "EA", "b": "friction", "s": "drive scale",
+              "c": "series compliance"}
     for j, nm in enumerate(names):
         if nm.startswith("a"):
             continue
@@ -539,6 +731,100 @@ def describe_combination(v: np.ndarray, pmap: ParameterMap, mechanism: Mechanism
     )
 
 
+def _validated_data(mechanism: Mechanism, commands, measured, noise_sigma_mm):
+    """Commands (N, m), measured (N, 2) and the mask of usable rows (sensor dropouts: a row of
+    NaN in ``measured`` is dropped from the residuals, its command still executed in order)."""
+    c = np.asarray(commands, dtype=np.float64)
+    y = np.asarray(measured, dtype=np.float64)
+    m = mechanism.m
+    if c.ndim != 2 or c.shape[1] != m:
+        raise ValueError(f"commands must have shape (N, {m}), got {c.shape}")
+    if y.shape != (c.shape[0], 2):
+        raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
+    if not np.all(np.isfinite(c)):
+        row = int(np.argwhere(~np.isfinite(c))[0, 0])
+        raise ValueError(f"commands row {row} is not finite")
+    nan_rows = np.all(np.isnan(y), axis=1)
+    bad = ~nan_rows & ~np.all(np.isfinite(y), axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"measured row {row} is not finite (a dropout is a row of NaN)")
+    if nan_rows.all():
+        raise ValueError("measured has no detected row (every row is NaN)")
+    if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
+        raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
+    return c, y, ~nan_rows
+
+
+class _Coordinates:
+    """The internal coordinates xi of the fit and the map to natural units x.
+
+    EA as a log-compliance eta = ln(EA_nom / EA) (the stretch T l0 / EA is linear in the
+    compliance and EA stays positive), the friction half width as b = |xi| (b >= 0 without
+    bounds), everything else as is; unbounded Levenberg-Marquardt. (Fitted in EA itself with a
+    bounded trust-region method, the problem stalled in local minima at low EA on draws with
+    +-20 % EA.) Prior, covariance and report are in natural units."""
+
+    def __init__(self, pmap: ParameterMap, ea_nom: float, x_sigma: np.ndarray):
+        self.ea = np.array([grp.startswith("EA") for grp in pmap.groups], dtype=bool)
+        self.fr = np.array([grp.startswith("friction") or grp == "compliance"
+                            for grp in pmap.groups], dtype=bool)
+        self.ea_nom = float(ea_nom)
+        self.scale = np.where(self.ea, x_sigma / self.ea_nom, x_sigma)
+
+    def nat(self, xi):
+        ea, fr = self.ea, self.fr
+        return np.where(ea, self.ea_nom * np.exp(-np.where(ea, xi, 0.0)),
+                        np.where(fr, np.abs(xi), xi))
+
+    def dnat(self, xi):
+        ea, fr = self.ea, self.fr
+        return np.where(ea, -self.ea_nom * np.exp(-np.where(ea, xi, 0.0)),
+                        np.where(fr, np.where(xi < 0, -1.0, 1.0), 1.0))
+
+    def xi_of(self, x):
+        return np.where(self.ea, np.log(self.ea_nom / np.where(self.ea, np.maximum(x, 1e-9), 1.0)), x)
+
+
+def _solve(resid, jac, coords: _Coordinates, xi0, shifts, loss, max_nfev, tol=1e-15):
+    """Least squares from each start xi0 (+ a common log-compliance shift); the lowest cost
+    wins. A robust ``loss`` (scipy's trust-region reflective, which supports it) then restarts
+    from the least-squares solution."""
+    sol, nfev = None, 0
+    f = lambda xi: resid(coords.nat(xi))
+    fj = lambda xi: jac(coords.nat(xi)) * coords.dnat(xi)[None, :]
+    for shift in shifts:
+        cand = least_squares(f, np.where(coords.ea, xi0 + shift, xi0), jac=fj,
+                             x_scale=coords.scale, method="lm", ftol=tol, xtol=tol,
+                             gtol=tol, max_nfev=max_nfev)
+        nfev += int(cand.nfev)
+        if sol is None or cand.cost < sol.cost - 1e-12 * max(1.0, sol.cost):
+            sol = cand
+    if loss != "linear":
+        sol = least_squares(f, sol.x, jac=fj, x_scale=coords.scale, method="trf", loss=loss,
+                            f_scale=ROBUST_F_SCALE, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+                            max_nfev=max_nfev)
+        nfev += int(sol.nfev)
+    return sol, nfev
+
+
+def _identifiability(Jdata, x_sigma, pmap, mechanism, weak_threshold):
+    """Singular values of the whitened data Jacobian in prior-scaled coordinates, the condition
+    number and the named weak combinations."""
+    k = Jdata.shape[1]
+    Js = Jdata * x_sigma[None, :]
+    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    if sv.shape[0] < k:
+        sv = np.concatenate([sv, np.zeros(k - sv.shape[0])])
+        Vt = np.vstack([Vt, np.zeros((k - Vt.shape[0], k))])
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    weak = tuple(
+        f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
+        for j in range(k) if sv[j] < weak_threshold
+    )
+    return sv, cond, weak
+
+
 def identify_elastostatic(
     mechanism: Mechanism,
     commands,
@@ -552,6 +838,9 @@ def identify_elastostatic(
     initial: ElastostaticModel | None = None,
     max_nfev: int = 200,
     weak_threshold: float = WEAK_THRESHOLD,
+    loss: str = "linear",
+    multistart: bool = True,
+    tol: float = 1e-15,
 ) -> ElastostaticIdentification:
     """Identify the elastostatic model from measured positions of commands executed in order.
 
@@ -559,148 +848,106 @@ def identify_elastostatic(
     ----------
     mechanism : the nominal mechanism.
     commands : (N, m) drive lengths in execution order, from ``start_state`` (default home).
-    measured : (N, 2) measured positions, mm; a row of NaN is a camera dropout (executed, not
-        measured: its residual is dropped).
+    measured : (N, 2) measured positions, mm; a row of NaN is a sensor dropout (no detection):
+        left out of the fit (its command still moves the rig), counted in ``n_dropped``.
     prior : ``"default"`` (:class:`ElastostaticPrior`), an :class:`ElastostaticPrior`, or None (no
         prior rows: plain least squares, e.g. for noise-free data).
     fit : groups to fit, from ``GROUPS``; the others stay at the prior mean (or ``initial``).
     noise_sigma_mm : measurement noise per axis (whitening).
     pulley_radius_mm : fixed, known pulley radius.
     initial : start (and fixed values) of the fit; default the prior mean model.
+    loss : ``"linear"`` (least squares) or a robust loss of ``scipy.optimize.least_squares``
+        (``"huber"``, ``"soft_l1"``, ``"cauchy"``) against sensor outliers, on the whitened rows
+        with the scale ``ROBUST_F_SCALE`` sigma.
+    multistart : start from several common EA scales (``STIFFNESS_STARTS``); False: one start.
+    tol : ftol = xtol = gtol of Levenberg-Marquardt (looser for the held-out folds).
     """
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    c, y, valid = _validated_data(mechanism, commands, measured, noise_sigma_mm)
     m = mechanism.m
-    c = validation.as_rows(commands, m, "commands", finite=False, allow_single=False)
-    y = validation.as_points(measured, "measured", finite=False, allow_single=False)
-    if y.shape != (c.shape[0], 2):
-        raise ValueError(f"measured must have shape ({c.shape[0]}, 2), got {y.shape}")
-    validation.as_commands(c, m, "commands")
-    # a camera dropout is a NaN row: the pose was executed (it shapes the friction history)
-    # but is not measured; the fit drops its residuals
-    seen = np.all(np.isfinite(y), axis=1)
-    partial = np.flatnonzero(np.isnan(y).any(axis=1) & ~np.isnan(y).all(axis=1)
-                             | np.isinf(y).any(axis=1))
-    if partial.size:
-        raise ValueError(f"measured {validation.row_label(int(partial[0]))} is not finite (a "
-                         "dropout is NaN in both coordinates)")
-    if not seen.any():
-        raise ValueError("measured has no detected row (every row is NaN)")
-    if not (np.isfinite(noise_sigma_mm) and noise_sigma_mm > 0):
-        raise ValueError(f"noise_sigma_mm must be finite and > 0, got {noise_sigma_mm}")
     pri, use_prior = _resolve_prior(prior)
     pmap = ParameterMap.build(m, fit)
     k = pmap.G.shape[1]
-    N = c.shape[0]
-    if not use_prior and 2 * int(seen.sum()) < k:
+    N = int(valid.sum())
+    if not use_prior and 2 * N < k:
         raise ValueError(f"{N} measurements cannot identify {k} parameters without a prior")
     state = home_state(mechanism) if start_state is None else start_state
     mean_model = pri.mean_model(mechanism, pulley_radius_mm)
     start_model = mean_model if initial is None else initial
-    theta_prior = mean_model.theta
-    sig_theta = pri.sigma_theta(mechanism)
-    x_prior = pmap.x_of(theta_prior)
-    x_sigma = pmap.x_of(sig_theta)
+    x_prior = pmap.x_of(mean_model.theta)
+    x_sigma = pmap.x_of(pri.sigma_theta(mechanism)) + pmap.x_of_extras(pri.sigma_extras(m))
     base = pmap.base(start_model.theta)
-    x0 = pmap.x_of(start_model.theta)
+    x0 = pmap.x_of(start_model.theta) + pmap.x_of_extras(start_model.extras)
     G = pmap.G
-
-    # Internal coordinates xi: the stiffness as a log-compliance eta = ln(EA_nom / EA) (the
-    # stretch T l0 / EA is linear in the compliance and EA stays positive), the friction half
-    # width as b = |xi| (b >= 0 without bounds), everything else as is; unbounded
-    # Levenberg-Marquardt. (Fitted in EA itself with a bounded trust-region method, the problem
-    # stalled in local minima at low EA on draws with +-20 % EA.) Prior, covariance and
-    # report are in natural units.
-    ea = np.array([grp.startswith("EA") for grp in pmap.groups])
-    fr = np.array([grp.startswith("friction") for grp in pmap.groups])
-    ea_nom = float(mechanism.cable_EA_N)
-
-    def nat(xi):
-        return np.where(ea, ea_nom * np.exp(-np.where(ea, xi, 0.0)), np.where(fr, np.abs(xi), xi))
-
-    def dnat(xi):
-        return np.where(ea, -ea_nom * np.exp(-np.where(ea, xi, 0.0)),
-                        np.where(fr, np.where(xi < 0, -1.0, 1.0), 1.0))
-
-    xi0 = np.where(ea, np.log(ea_nom / np.where(ea, np.maximum(x0, 1e-9), 1.0)), x0)
-    xi_scale = np.where(ea, x_sigma / ea_nom, x_sigma)
-    template = start_model
+    coords = _Coordinates(pmap, mechanism.cable_EA_N, x_sigma)
+    yv = y[valid]
 
     def model_of(x):
-        return template.with_theta(base + G @ x)
+        th = template.with_theta(base + G @ x)
+        return th.with_extras(pmap.extras_of(x, start_model.extras))
 
-    n_seen = int(seen.sum())
+    template = start_model
 
     def resid(x):
         P = model_of(x).predict(c, state)
-        r = ((y[seen] - P[seen]) / noise_sigma_mm).ravel()
+        r = ((yv - P[valid]) / noise_sigma_mm).ravel()
         if use_prior:
             r = np.concatenate([r, (x - x_prior) / x_sigma])
         return r
 
     def jac(x):
-        _, J = model_of(x).sensitivity(c, state)
-        Jd = -(J[seen] @ G).reshape(2 * n_seen, k) / noise_sigma_mm
+        Jx = fitted_jacobian(model_of(x), pmap, c, state)[1][valid]
+        Jd = -Jx.reshape(2 * N, k) / noise_sigma_mm
         if use_prior:
             Jd = np.vstack([Jd, np.diag(1.0 / x_sigma)])
         return Jd
 
     # The weakest direction is a common EA scale, along which the cost has a second basin at
     # low EA: start from several common stiffness scales and keep the lowest cost.
-    sol, nfev = None, 0
-    for shift in (STIFFNESS_STARTS if ea.any() else (0.0,)):
-        cand = least_squares(
-            lambda xi: resid(nat(xi)), np.where(ea, xi0 + shift, xi0),
-            jac=lambda xi: jac(nat(xi)) * dnat(xi)[None, :],
-            x_scale=xi_scale, method="lm", ftol=1e-15, xtol=1e-15, gtol=1e-15,
-            max_nfev=max_nfev,
-        )
-        nfev += int(cand.nfev)
-        if sol is None or cand.cost < sol.cost - 1e-12 * max(1.0, sol.cost):
-            sol = cand
-    x = nat(sol.x)
+    shifts = STIFFNESS_STARTS if (coords.ea.any() and multistart) else (0.0,)
+    sol, nfev = _solve(resid, jac, coords, coords.xi_of(x0), shifts, loss, max_nfev, tol)
+    x = coords.nat(sol.x)
     model = model_of(x)
     Jw = jac(x)
-    Jdata = Jw[: 2 * n_seen]
     # covariance of x: (J^T J)^-1 of the whitened problem
-    JtJ = Jw.T @ Jw
-    cov = np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True)
+    cov = np.linalg.pinv(Jw.T @ Jw, rcond=1e-14, hermitian=True)
     x_std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    # identifiability: whitened data Jacobian in prior-scaled coordinates
-    Js = Jdata * x_sigma[None, :]
-    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
-    if sv.shape[0] < k:
-        sv = np.concatenate([sv, np.zeros(k - sv.shape[0])])
-        Vt = np.vstack([Vt, np.zeros((k - Vt.shape[0], k))])
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    weak = tuple(
-        f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
-        for j in range(k) if sv[j] < weak_threshold
-    )
+    sv, cond, weak = _identifiability(Jw[: 2 * N], x_sigma, pmap, mechanism, weak_threshold)
     theta_std = np.abs(G) @ x_std
     std = {
         "anchors_mm": theta_std[: 2 * m].reshape(m, 2),
         "zero_length_mm": theta_std[2 * m : 3 * m],
         "EA_N": theta_std[3 * m : 4 * m],
         "friction_half_width_mm": theta_std[4 * m :],
+        "drive_scale": (np.abs(pmap.S) @ x_std)[:m] if pmap.S is not None else np.zeros(m),
+        "series_compliance_mm_per_N": (np.abs(pmap.S) @ x_std)[m:] if pmap.S is not None
+        else np.zeros(m),
     }
-    P = model.predict(c, state)
-    rms = float(np.sqrt(np.mean(np.sum((y[seen] - P[seen]) ** 2, axis=1))))
+    r = yv - model.predict(c, state)[valid]
+    rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if N else float("nan")
     return ElastostaticIdentification(
         model=model, names=pmap.names, x=x, x_std=x_std, covariance=cov, std=std,
         singular_values=sv, condition_number=cond, weak=weak, rms_residual_mm=rms,
-        n_measurements=n_seen, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
+        n_measurements=N, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
         noise_sigma_mm=float(noise_sigma_mm), parameter_map=pmap,
+        chi2=float(np.sum(r**2) / noise_sigma_mm**2), n_dropped=int(c.shape[0] - N), loss=loss,
     )
 
 
 __all__ = [
+    "COMPLIANT_FIT",
     "DEFAULT_FIT",
     "DEFAULT_MIN_TENSION_N",
     "GROUPS",
+    "LOSSES",
+    "WIDE_FIT",
     "ElastostaticIdentification",
     "ElastostaticModel",
     "ElastostaticPrior",
     "ParameterMap",
     "describe_combination",
+    "fitted_jacobian",
     "home_command",
     "home_state",
     "identify_elastostatic",
