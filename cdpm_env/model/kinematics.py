@@ -44,13 +44,28 @@ def cable_vectors(anchors: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.nd
     return lengths, L / lengths[..., None]
 
 
-def inverse_kinematics(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Cable lengths l_i = ||a_i - P|| (Eq. 1), ``(n, m)`` mm."""
+def inverse_kinematics(anchors: np.ndarray, P: np.ndarray, attachments_mm=None) -> np.ndarray:
+    """Cable lengths l_i = ||a_i - P|| (Eq. 1), ``(n, m)`` mm.
+
+    With ``attachments_mm`` ``(m, 2)`` (platform frame), ``P`` holds poses ``(n, 3)`` (x mm, y mm,
+    phi rad) and l_i = ||a_i - p - R(phi) b_i|| (:mod:`cdpm_env.model.platform`).
+    """
+    if attachments_mm is not None:
+        from cdpm_env.model import platform
+
+        return platform.inverse_kinematics(anchors, P, attachments_mm)
     return cable_vectors(anchors, P)[0]
 
 
-def jacobian(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Velocity Jacobian J, rows u_i^T (Eq. 5), ``(n, m, 2)``, with l_dot = -J v (Eq. 3-4)."""
+def jacobian(anchors: np.ndarray, P: np.ndarray, attachments_mm=None) -> np.ndarray:
+    """Velocity Jacobian J, rows u_i^T (Eq. 5), ``(n, m, 2)``, with l_dot = -J v (Eq. 3-4).
+
+    With ``attachments_mm``, poses ``(n, 3)`` and rows [u_i^T, (r_i x u_i)_z], ``(n, m, 3)``.
+    """
+    if attachments_mm is not None:
+        from cdpm_env.model import platform
+
+        return platform.jacobian(anchors, P, attachments_mm)
     return cable_vectors(anchors, P)[1]
 
 
