@@ -62,7 +62,7 @@ def test_forward_kinematics_recovers_the_pose():
     res = platform.solve_forward_kinematics(ANCHORS, platform.inverse_kinematics(ANCHORS, X, ATTACH),
                                             ATTACH)
     assert res.converged.all() and res.inside.all()
-    np.testing.assert_allclose(res.position_mm, X, atol=1e-7)
+    np.testing.assert_allclose(res.pose, X, atol=1e-7)
 
 
 def test_error_jacobian_predicts_the_pose_error_to_first_order():
@@ -79,7 +79,7 @@ def test_error_jacobian_predicts_the_pose_error_to_first_order():
         true = platform.solve_forward_kinematics(ANCHORS + da, l_cmd + dl, ATTACH + db, X0=X)
         assert true.converged.all()
         dX = np.einsum("nij,j->ni", platform.error_jacobian(ANCHORS, X, ATTACH), p)
-        misfit.append(np.abs(true.position_mm - X - dX).max() / np.abs(dX).max())
+        misfit.append(np.abs(true.pose - X - dX).max() / np.abs(dX).max())
     # what the linear model misses is second order: relative to dX it shrinks like the errors
     assert misfit[0] < 1e-3 and misfit[1] < misfit[0] / 8
 

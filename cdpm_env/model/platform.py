@@ -23,9 +23,20 @@ lengths ``(n, m)``, Jacobians ``(n, m, 3)``, the error Jacobian ``(n, 3, 5m)``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from cdpm_env.model.kinematics import ForwardKinematicsResult
+
+@dataclass(frozen=True)
+class PoseResult:
+    """Per-pose outcome of :func:`solve_forward_kinematics`."""
+
+    pose: np.ndarray  # (n, 3) x mm, y mm, phi rad
+    residual_mm: np.ndarray  # (n,) rms of ||a_i - p - R b_i|| - l_i
+    converged: np.ndarray  # (n,) bool
+    inside: np.ndarray  # (n,) bool: every attachment point inside the exit points' convex hull
+    iterations: int
 
 
 def _poses(X: np.ndarray) -> np.ndarray:
@@ -120,13 +131,13 @@ def error_jacobian(anchors_mm, X, attachments_mm) -> np.ndarray:
 
 
 def solve_forward_kinematics(anchors_mm, lengths_mm, attachments_mm, X0=None, *,
-                             tol=1e-10, max_iter=60) -> ForwardKinematicsResult:
+                             tol=1e-10, max_iter=60) -> PoseResult:
     """Least-squares pose ``(n, 3)`` from lengths ``(n, m)``, m >= 3, batched Levenberg-Marquardt.
 
     Minimises sum_i (||a_i - p - R b_i|| - l_i)^2 over (x, y, phi) from ``X0`` (default: the exit
     points' centroid, phi = 0). The step is scaled so that phi and the positions are comparable:
     a rotation of the attachment radius' size counts like a translation of the same size.
-    ``position_mm`` holds the poses; ``inside`` flags poses whose attachment points all lie in the
+    ``inside`` flags poses whose attachment points all lie in the
     exit points' convex hull.
     """
     a = np.asarray(anchors_mm, dtype=np.float64)
@@ -176,4 +187,4 @@ def solve_forward_kinematics(anchors_mm, lengths_mm, attachments_mm, X0=None, *,
     eq = ConvexHull(a).equations
     pts = attachment_positions(X, b).reshape(-1, 2)
     inside = np.all(pts @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1).reshape(n, m).all(axis=1)
-    return ForwardKinematicsResult(X, np.sqrt(cost / m), converged & np.isfinite(cost), inside, it)
+    return PoseResult(X, np.sqrt(cost / m), converged & np.isfinite(cost), inside, it)
