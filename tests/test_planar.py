@@ -174,3 +174,9 @@ def test_public_kinematics_take_attachments():
     np.testing.assert_array_equal(kinematics.inverse_kinematics(ANCHORS, X, attachments_mm=ATTACH),
                                   platform.inverse_kinematics(ANCHORS, X, ATTACH))
     assert kinematics.jacobian(ANCHORS, X, attachments_mm=ATTACH).shape == (1, 4, 3)
+
+
+def test_a_pose_on_the_line_of_two_exits_is_singular():
+    # both cables horizontal: they cannot hold any weight, whatever the tension limits
+    res = wrench_feasible([[-500.0, 0.0], [500.0, 0.0]], [[0.0, 0.0]], 1.0, 0.0, 1e6)
+    assert res.singular[0] and not res.feasible[0]

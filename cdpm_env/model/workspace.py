@@ -80,7 +80,9 @@ def zonotope_test(W: np.ndarray, q: np.ndarray, t_min, t_max) -> WorkspaceResult
     radius = np.abs(reach) @ half  # (n, k)
     offset = np.abs(np.einsum("nkd,nd->nk", Nu, q - c))
     slack = np.where(valid, radius - offset, np.inf)
-    singular = np.linalg.matrix_rank(W) < d
+    gram = np.linalg.det(np.einsum("nim,njm->nij", W, W))
+    col = np.einsum("nim,nim->nm", W, W)  # squared column norms
+    singular = gram <= 1e-12 * np.prod(np.sort(col, axis=1)[:, -d:], axis=1)
     margin = np.min(slack, axis=1)
     feasible = (margin >= -_REL_TOL * np.maximum(1.0, np.max(radius, axis=1))) & ~singular
     return WorkspaceResult(feasible, np.where(singular, -np.inf, margin), singular)
