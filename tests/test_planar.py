@@ -180,3 +180,90 @@ def test_a_pose_on_the_line_of_two_exits_is_singular():
     # both cables horizontal: they cannot hold any weight, whatever the tension limits
     res = wrench_feasible([[-500.0, 0.0], [500.0, 0.0]], [[0.0, 0.0]], 1.0, 0.0, 1e6)
     assert res.singular[0] and not res.feasible[0]
+
+
+# ------------------------------------------------------------------------ platform statics
+
+
+def _statics(mass=0.5, com=(0.0, 0.0), EA=5000.0):
+    from cdpm_env.model.platform_statics import PlatformStatics
+
+    return PlatformStatics(ANCHORS, ATTACH, EA, mass, com)
+
+
+def test_platform_equilibrium_balances_forces_and_moments():
+    rng = np.random.default_rng(8)
+    X = _random_poses(rng, 50)
+    st = _statics(mass=0.5, com=(5.0, -3.0))
+    l0 = platform.inverse_kinematics(ANCHORS, X, ATTACH) * (1 - 20.0 / 5000.0)  # pretension rule
+    eq = st.solve(l0)
+    assert eq.converged.all()
+    # the balance checked independently, cable by cable, with explicit cross products
+    for k in range(0, 50, 7):
+        x, y, phi = eq.pose[k]
+        R = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
+        force, moment = np.array([0.0, -0.5 * GRAVITY_M_S2]), 0.0
+        rc = R @ np.array([5.0, -3.0])
+        moment += rc[0] * force[1] - rc[1] * force[0]
+        for a, b, L0 in zip(ANCHORS, ATTACH, l0[k]):
+            r = R @ b
+            vec = a - np.array([x, y]) - r
+            lam = np.linalg.norm(vec)
+            t = 5000.0 / L0 * max(lam - L0, 0.0)
+            force = force + t * vec / lam
+            moment += t * (r[0] * vec[1] - r[1] * vec[0]) / lam
+        assert np.linalg.norm(force) < 1e-8 and abs(moment) < 1e-6
+
+
+def test_two_cable_suspended_platform_against_a_hand_solution():
+    # symmetric: exits (+-d, 0), attachments (+-b, 0), equal free lengths: phi = 0, x = 0 and the
+    # depth h solves 2 k (lambda(h) - l0) cos(theta) = m g with lambda = sqrt((d - b)^2 + h^2)
+    from scipy.optimize import brentq
+
+    from cdpm_env.model.platform_statics import PlatformStatics
+
+    d, b, EA, mass, l0 = 600.0, 80.0, 4000.0, 2.0, 700.0
+    st = PlatformStatics([[-d, 0.0], [d, 0.0]], [[-b, 0.0], [b, 0.0]], EA, mass)
+    k = EA / l0
+
+    def balance(h):
+        lam = np.hypot(d - b, h)
+        return 2 * k * (lam - l0) * h / lam - mass * GRAVITY_M_S2
+
+    h = brentq(balance, np.sqrt(l0**2 - (d - b) ** 2), 2 * l0)
+    eq = st.solve([[l0, l0]], X0=[[5.0, -h + 10.0, 0.01]])
+    assert eq.converged[0]
+    np.testing.assert_allclose(eq.pose[0], [0.0, -h, 0.0], atol=1e-8)
+
+
+def test_coincident_attachments_give_the_point_mass_equilibrium():
+    from cdpm_env.model.statics import solve_equilibrium
+    from cdpm_env.model.platform_statics import PlatformStatics
+
+    rng = np.random.default_rng(9)
+    P = rng.uniform(-300, 300, (10, 2))
+    from cdpm_env.model import kinematics
+
+    l0 = kinematics.inverse_kinematics(ANCHORS, P) * (1 - 20.0 / 5000.0)
+    point = solve_equilibrium(ANCHORS, l0, 5000.0, np.array([0.0, -0.3 * GRAVITY_M_S2]))
+    plat = PlatformStatics(ANCHORS, np.zeros((4, 2)), 5000.0, 0.3).solve(l0)
+    assert plat.converged.all()
+    np.testing.assert_allclose(plat.pose[:, :2], point.position_mm, atol=1e-8)
+    np.testing.assert_allclose(plat.tensions_N, point.tensions_N, atol=1e-7)
+
+
+def test_pymunk_platform_settles_onto_the_quasi_static_pose():
+    from cdpm_env.sim.platform_dynamics import PlatformSimulator
+
+    rng = np.random.default_rng(10)
+    X = _random_poses(rng, 4) * np.array([0.5, 0.5, 0.5])
+    l0 = platform.inverse_kinematics(ANCHORS, X, ATTACH) * (1 - 20.0 / 5000.0)
+    static = _statics(mass=0.5).solve(l0)
+    inertia = 0.5 * (100.0**2 + 60.0**2) / 12  # a 100 x 60 mm plate, kg mm^2
+    sim = PlatformSimulator(ANCHORS, ATTACH, 5000.0, 0.5, inertia)
+    sim.reset(X[0])
+    res = sim.settle(l0, max_s=8.0)
+    assert res.settled.all()
+    assert np.abs(res.pose[:, :2] - static.pose[:, :2]).max() < 0.01  # mm
+    assert np.degrees(np.abs(res.pose[:, 2] - static.pose[:, 2])).max() < 0.01
+    np.testing.assert_allclose(res.tensions_N, static.tensions_N, atol=1e-3)
