@@ -237,8 +237,8 @@ def test_two_cable_suspended_platform_against_a_hand_solution():
 
 
 def test_coincident_attachments_give_the_point_mass_equilibrium():
-    from cdpm_env.model.statics import solve_equilibrium
     from cdpm_env.model.platform_statics import PlatformStatics
+    from cdpm_env.model.statics import solve_equilibrium
 
     rng = np.random.default_rng(9)
     P = rng.uniform(-300, 300, (10, 2))

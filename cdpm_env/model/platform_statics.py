@@ -122,7 +122,7 @@ class PlatformStatics:
             step = np.where(done[:, None], 0.0, step * scale)
             alpha = np.ones(X.shape[0])
             for _ in range(30):  # backtracking on the potential
-                Fn, Vn, Tn = self._state(X + alpha[:, None] * step, l0)
+                Vn = self._state(X + alpha[:, None] * step, l0)[1]
                 ok = (Vn <= V + 1e-12 * np.abs(V) + 1e-15) | done
                 if np.all(ok):
                     break

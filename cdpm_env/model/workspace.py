@@ -52,7 +52,7 @@ def _limits(t, m: int, name: str) -> np.ndarray:
 
 def _facet_normals(W: np.ndarray) -> np.ndarray:
     """Candidate facet normals ``(n, k, d)`` of the zonotope of the columns of W ``(n, d, m)``."""
-    n, d, m = W.shape
+    d, m = W.shape[1:]
     if d == 2:
         return np.stack([-W[:, 1, :], W[:, 0, :]], axis=-1)  # (n, m, 2)
     if d == 3:
