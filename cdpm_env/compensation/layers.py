@@ -153,8 +153,16 @@ class CommandLayer(gym.Wrapper):
         raise NotImplementedError
 
     def state_evaluations(self, state: Any) -> int:
-        """Model evaluations spent by the calibration itself (e.g. a least-squares fit)."""
-        return 0
+        """Model evaluations spent by the calibration itself (e.g. a least-squares fit).
+
+        Default: none for a layer of the new protocol; for one of the earlier protocol, the
+        evaluations its calibration left in its attributes (its fit's ``identification.nfev`` and
+        its optimisations' ``optimization_results``)."""
+        if not self._legacy_protocol():
+            return 0
+        fit = getattr(getattr(self, "identification", None), "nfev", 0) or 0
+        runs = getattr(self, "optimization_results", None) or ()
+        return int(fit) + sum(int(r.nfev) for r in runs)
 
     # --- the chain ---------------------------------------------------------------------------
     def inner_command_for(self, points_mm: np.ndarray) -> np.ndarray:
