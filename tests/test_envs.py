@@ -417,9 +417,9 @@ def test_wrong_action_shape_raises(shape):
 
 def test_target_outside_the_workspace_raises_naming_the_row():
     traj = np.array([[0.0, 0.0], [100.0, 50.0], [760.0, 0.0], [0.0, 2000.0]])
-    with pytest.raises(ValueError, match=r"trajectory row 2 \[760.0, 0.0\].*outside"):
+    with pytest.raises(ValueError, match=r"trajectory row 3 \[760.0, 0.0\].*outside"):
         CompensationEnv(trajectory=traj)
-    with pytest.raises(ValueError, match="trajectory row 1 is not finite"):
+    with pytest.raises(ValueError, match="trajectory row 2 is not finite"):
         CompensationEnv(trajectory=[[0.0, 0.0], [np.nan, 1.0]])
     with pytest.raises(ValueError, match=r"\(n, 2\) array"):
         CompensationEnv(trajectory=np.zeros((3, 3)))
@@ -596,7 +596,7 @@ def test_reset_options_trajectory_holds_for_one_episode():
     assert np.array_equal(env.unwrapped.targets_mm, line_p2p3()) and time_limits(env) == [50]
     env.reset(seed=0, options={"trajectory": "circle"})
     assert np.array_equal(env.unwrapped.targets_mm, circle()) and time_limits(env) == [51]
-    with pytest.raises(ValueError, match=r"trajectory row 1 \[900.0, 0.0\].*outside"):
+    with pytest.raises(ValueError, match=r"trajectory row 2 \[900.0, 0.0\].*outside"):
         env.reset(options={"trajectory": [[0.0, 0.0], [900.0, 0.0]]})
 
 

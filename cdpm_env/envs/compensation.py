@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from cdpm_env import validation
 from cdpm_env.model import kinematics
 from cdpm_env.sim.rig import DYNAMIC_MODES, FIDELITIES, Rig
 from cdpm_env.sim.scenario import load_scenario
@@ -50,15 +51,10 @@ def resolve_trajectory(trajectory: Any, static_seed: int = 0,
         raise ValueError(f"unknown trajectory {trajectory!r}; known: {', '.join(TRAJECTORY_NAMES)}, "
                          f"or an (n, 2) array in mm")
     try:
-        pts = np.array(trajectory, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError("trajectory must be a name or an (n, 2) array of numbers") from None
-    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
-        raise ValueError(f"trajectory must be a name or an (n, 2) array, got shape {pts.shape}")
-    if not np.all(np.isfinite(pts)):
-        row = int(np.argwhere(~np.isfinite(pts))[0, 0])
-        raise ValueError(f"trajectory row {row} is not finite: {pts[row].tolist()}")
-    return pts
+        return validation.as_points(trajectory, "trajectory", allow_single=False, min_rows=1,
+                                    copy=True)
+    except ValueError as exc:
+        raise ValueError(f"{exc} (a trajectory is a name or an (n, 2) array in mm)") from None
 
 
 def _positive_finite(name: str, value: Any) -> float:
@@ -300,14 +296,8 @@ class CompensationEnv(gym.Env):
 
     def _resolve(self, trajectory: Any, rng: np.random.Generator | None) -> np.ndarray:
         pts = resolve_trajectory(trajectory, self.static_seed, rng, self.mechanism.anchors_mm)
-        outside = ~self.mechanism.contains(pts, margin_mm=1.0)
-        if np.any(outside):
-            row = int(np.flatnonzero(outside)[0])
-            raise ValueError(
-                f"trajectory row {row} {pts[row].tolist()} lies outside the workspace "
-                f"(the exit points' convex hull)"
-            )
-        return pts
+        return validation.check_inside_workspace(self.mechanism.anchors_mm, pts, "trajectory",
+                                                 margin_mm=1.0)
 
     def _set_targets(self, pts: np.ndarray) -> None:
         """The episode's targets and everything the env derives from them."""
