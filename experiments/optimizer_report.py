@@ -198,6 +198,17 @@ def _per_target_errors(records, method) -> dict:
     return out
 
 
+def _wilcoxon_rows(pairs, data) -> list[list]:
+    """One table row per distinct pair (a, b): the paired Wilcoxon test of ``data[a]`` against
+    ``data[b]`` (n, median a - b, p or why there is none)."""
+    rows = []
+    for a, b in dict.fromkeys(pairs):
+        w = stats.paired_wilcoxon(data[a], data[b])
+        rows.append([f"`{a}`", f"`{b}`", w["n"], _fmt(w["median_diff"]),
+                     _fmt(w["pvalue"]) if w["status"] == "ok" else w["reason"]])
+    return rows
+
+
 def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
     recs = [r for r in records if r.get("trajectory") == "line"]
     methods = stats.ordered_unique(r["method"] for r in _direct_records(recs))
@@ -226,14 +237,10 @@ def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
     if len(order) >= 2:
         text += (f"\nSpread of the medians: {_fmt(med[order[0]])} mm (`{order[0]}`) to "
                  f"{_fmt(med[order[-1]])} mm (`{order[-1]}`).\n")
-    wrows = []
     pairs = [(order[0], m) for m in order[1:]]
     if "direct-issa" in methods and "direct-ssa" in methods:
         pairs.append(("direct-issa", "direct-ssa"))
-    for a, b in dict.fromkeys(pairs):
-        w = stats.paired_wilcoxon(atp[a], atp[b])
-        wrows.append([f"`{a}`", f"`{b}`", w["n"], _fmt(w["median_diff"]),
-                      _fmt(w["pvalue"]) if w["status"] == "ok" else w["reason"]])
+    wrows = _wilcoxon_rows(pairs, atp)
     if wrows:
         text += ("\nPaired Wilcoxon signed-rank tests of AT_p (by seed; median a - b in mm):\n\n"
                  + _table(["a", "b", "n", "median a - b", "p"], wrows))
@@ -248,11 +255,7 @@ def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
         text += (f"\nPer (seed, target) pair (barycentre error of each target, {len(keys)} pairs): "
                  f"Friedman test across the {len(methods)} direct methods, p = "
                  f"{_fmt(float(fr.pvalue))}.\n")
-    prow = []
-    for a, b in dict.fromkeys(pairs):
-        w = stats.paired_wilcoxon(per[a], per[b])
-        prow.append([f"`{a}`", f"`{b}`", w["n"], _fmt(w["median_diff"]),
-                     _fmt(w["pvalue"]) if w["status"] == "ok" else w["reason"]])
+    prow = _wilcoxon_rows(pairs, per)
     if prow:
         text += ("\nPaired Wilcoxon signed-rank tests of the per-target error, paired by (seed, "
                  "target):\n\n" + _table(["a", "b", "pairs", "median a - b mm", "p"], prow))

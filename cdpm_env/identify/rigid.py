@@ -59,6 +59,7 @@ from cdpm_env import validation
 from cdpm_env.model.kinematics import (
     error_jacobian,
     forward_kinematics,
+    inverse_2x2,
     inverse_kinematics,
     solve_forward_kinematics,
 )
@@ -191,14 +192,7 @@ def rigid_model_jacobian(
     n, m = d.shape
     uu = u[..., :, None] * u[..., None, :]
     K = uu + (r / d)[..., None, None] * (np.eye(2) - uu)
-    H = K.sum(axis=1)
-    det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] * H[:, 1, 0]
-    Hinv = np.empty_like(H)
-    Hinv[:, 0, 0] = H[:, 1, 1]
-    Hinv[:, 1, 1] = H[:, 0, 0]
-    Hinv[:, 0, 1] = -H[:, 0, 1]
-    Hinv[:, 1, 0] = -H[:, 1, 0]
-    Hinv /= det[:, None, None]
+    Hinv = inverse_2x2(K.sum(axis=1))
     J = np.empty((n, 2, 3 * m))
     # column block of da_i: H^-1 K_i (2 x 2), laid out as [da_ix, da_iy]
     J[:, :, : 2 * m] = np.einsum("nij,nmjk->nimk", Hinv, K).reshape(n, 2, 2 * m)

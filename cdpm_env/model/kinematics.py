@@ -62,17 +62,21 @@ def jacobian(anchors: np.ndarray, P: np.ndarray, attachments_mm=None) -> np.ndar
     return cable_vectors(anchors, P)[1]
 
 
+def inverse_2x2(A: np.ndarray) -> np.ndarray:
+    """The inverses of a batch of 2 x 2 matrices ``(n, 2, 2)``, by the adjugate over the determinant."""
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    inv = np.empty_like(A)
+    inv[:, 0, 0] = A[:, 1, 1]
+    inv[:, 1, 1] = A[:, 0, 0]
+    inv[:, 0, 1] = -A[:, 0, 1]
+    inv[:, 1, 0] = -A[:, 1, 0]
+    inv /= det[:, None, None]
+    return inv
+
+
 def pseudo_inverse(J: np.ndarray) -> np.ndarray:
     """J^+ = (J^T J)^-1 J^T (Eq. 10) of a batch of Jacobians ``(n, m, 2)`` -> ``(n, 2, m)``."""
-    JtJ = np.einsum("nmi,nmj->nij", J, J)
-    det = JtJ[:, 0, 0] * JtJ[:, 1, 1] - JtJ[:, 0, 1] * JtJ[:, 1, 0]
-    inv = np.empty_like(JtJ)
-    inv[:, 0, 0] = JtJ[:, 1, 1]
-    inv[:, 1, 1] = JtJ[:, 0, 0]
-    inv[:, 0, 1] = -JtJ[:, 0, 1]
-    inv[:, 1, 0] = -JtJ[:, 1, 0]
-    inv /= det[:, None, None]
-    return np.einsum("nij,nmj->nim", inv, J)
+    return np.einsum("nij,nmj->nim", inverse_2x2(np.einsum("nmi,nmj->nij", J, J)), J)
 
 
 def exit_point_jacobian(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
