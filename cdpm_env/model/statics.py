@@ -35,11 +35,13 @@ less than half of it is still active.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from cdpm_env import validation
+from cdpm_env.model import statics_point
 from cdpm_env.model.cables import PulleyLayout, geometry_cable_major
 
 EPS = np.finfo(np.float64).eps
@@ -271,53 +273,161 @@ def solve_equilibrium(
     cable_weight_N_per_mm : weight of the cables per mm of unstretched length; > 0 solves on
         Irvine's elastic catenaries (:func:`cdpm_env.model.statics_sag.solve_equilibrium_sag`,
         which needs ``pulley_radius_mm`` = 0); 0 (default) is the straight cable, unchanged.
+
+    Equal to ``StaticsSolver(anchors_mm, EA_N, weight_N, pulley_radius_mm, law=law,
+    cable_weight_N_per_mm=cable_weight_N_per_mm).solve(free_length_mm, P0, tol_N,
+    max_iter=max_iter)``; a caller solving many batches for one rig keeps the
+    :class:`StaticsSolver`.
     """
-    if law is not None and law.linear and getattr(law, "is_plain", False):
-        law = None  # the contract's law, bit for bit
-    lay = PulleyLayout.build(anchors_mm, pulley_radius_mm)
-    m = lay.anchors_mm.shape[0]
-    l0 = validation.as_rows(free_length_mm, m, "free_length_mm", positive=True)
-    EA = np.broadcast_to(np.asarray(EA_N, dtype=np.float64), (m,))
-    if not np.all(np.isfinite(EA)) or np.any(EA <= 0):
-        raise ValueError("EA_N must be finite and > 0")
-    w = np.asarray(weight_N, dtype=np.float64).reshape(2)
-    n = l0.shape[0]
-    if cable_weight_N_per_mm != 0.0:
-        if law is not None:
+    return StaticsSolver(anchors_mm, EA_N, weight_N, pulley_radius_mm, law=law,
+                         cable_weight_N_per_mm=cable_weight_N_per_mm).solve(
+        free_length_mm, P0, tol_N, max_iter=max_iter)
+
+
+class StaticsSolver:
+    """:func:`solve_equilibrium` for one rig, its constants (pulley layout, stiffness constants,
+    tolerance floor, the single point's constants) validated and computed once.
+
+    ``solve(free_length_mm, P0=None, tol_N=1e-9, *, max_iter=60)`` returns what
+    :func:`solve_equilibrium` returns for the same arguments, bit for bit. A single row of free
+    lengths (n = 1) with a linear law and massless cables runs on Python floats
+    (:mod:`cdpm_env.model.statics_point`, the same arithmetic without NumPy's per-operation
+    overhead); everything else on the batched solver.
+    """
+
+    def __init__(self, anchors_mm, EA_N, weight_N, pulley_radius_mm: float = 0.0, *, law=None,
+                 cable_weight_N_per_mm: float = 0.0) -> None:
+        if law is not None and law.linear and getattr(law, "is_plain", False):
+            law = None  # the contract's law, bit for bit
+        self.layout = lay = PulleyLayout.build(anchors_mm, pulley_radius_mm)
+        self.m = m = lay.anchors_mm.shape[0]
+        EA = np.broadcast_to(np.asarray(EA_N, dtype=np.float64), (m,))
+        if not np.all(np.isfinite(EA)) or np.any(EA <= 0):
+            raise ValueError("EA_N must be finite and > 0")
+        self.EA = EA
+        self.weight = np.asarray(weight_N, dtype=np.float64).reshape(2)
+        self.law = law
+        self.cable_weight = cable_weight_N_per_mm
+        if cable_weight_N_per_mm != 0.0 and law is not None:
             raise ValueError("cable_weight_N_per_mm > 0 needs the plain cable law (a series "
                              "compliance on a sagging cable is not modelled)")
-        return _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter)
-    if P0 is None:
-        start = trilateration(lay.anchors_mm, l0 * (1.0 + START_STRAIN))
-    else:
-        start = np.asarray(P0, dtype=np.float64)
-        if start.shape == (2,):
-            start = np.broadcast_to(start, (n, 2))
-        if start.shape != (n, 2) or not np.all(np.isfinite(start)):
-            raise ValueError(f"P0 must be finite with shape ({n}, 2) or (2,), got {start.shape}")
-    tol = max(float(tol_N), 32.0 * EPS * float(EA.sum()))
-    P = np.empty((n, 2))
-    residual = np.empty(n)
-    T = np.empty((n, m))
-    taut = np.empty((n, m), dtype=bool)
-    iters = 0
-    l0T = np.ascontiguousarray(l0.T)
-    for lo in range(0, n, CHUNK_ROWS):
-        hi = min(n, lo + CHUNK_ROWS)
-        Pc, Tc, sc, residual[lo:hi], it = _solve_chunk(
-            lay, l0T[:, lo:hi], EA, w[0], w[1], start[lo:hi], tol, max_iter, law
-        )
-        P[lo:hi] = Pc
-        T[lo:hi] = Tc.T
-        taut[lo:hi] = (Tc > 0.0).T if law is not None and not law.linear else (sc > 0.0).T
-        iters = max(iters, it)
-    ok = np.isfinite(residual) & np.all(np.isfinite(P), axis=1)
-    if not ok.all():  # never hand out NaN: fall back to the start, flagged
-        P[~ok] = np.where(np.isfinite(start[~ok]), start[~ok], 0.0)
-        T[~ok] = 0.0
-        residual[~ok] = np.inf
-    conv = ok & (residual <= tol)
-    return Equilibrium(P, T, ~taut, residual, conv, iters)
+        self._tol_floor = 32.0 * EPS * float(EA.sum())
+        self._point = None
+        if cable_weight_N_per_mm == 0.0 and (law is None or law.linear):
+            self._point = _point_constants(lay, EA, self.weight, law)
+
+    def solve(self, free_length_mm, P0=None, tol_N: float = 1e-9, *,
+              max_iter: int = 60) -> Equilibrium:
+        if self._point is not None:
+            eq = self._solve_point(free_length_mm, P0, tol_N, max_iter)
+            if eq is not None:
+                return eq
+        return self._solve_batch(free_length_mm, P0, tol_N, max_iter)
+
+    @property
+    def single_point(self) -> bool:
+        """True when one row runs on the single-point path (a linear law, massless cables)."""
+        return self._point is not None
+
+    def _solve_point(self, free_length_mm, P0, tol_N, max_iter) -> Equilibrium | None:
+        """One row on Python floats, or None (another shape, input the batched solver must
+        refuse, or a point the batched solver must decide)."""
+        m = self.m
+        l0 = np.asarray(free_length_mm, dtype=np.float64)
+        if l0.shape != (1, m) and l0.shape != (m,):
+            return None
+        return self.solve_row(l0.reshape(m).tolist(), P0, tol_N, max_iter=max_iter)
+
+    def solve_row(self, free_length_mm: list, P0=None, tol_N: float = 1e-9, *,
+                  max_iter: int = 60) -> Equilibrium | None:
+        """:meth:`solve` of one row given as a list of m floats, on the single-point path (the
+        same numbers); None when that path does not apply (see :attr:`single_point`), the row
+        or ``P0`` is not valid input (the batched :meth:`solve` then refuses it), or the
+        point needs the batched solver (a point inside a pulley, a division by zero, no finite
+        result). A caller that gets None calls :meth:`solve`."""
+        k = self._point
+        row = free_length_mm
+        if k is None or len(row) != self.m or not all(0.0 < v < math.inf for v in row):
+            return None
+        if P0 is None:
+            px, py = statics_point.start(k, row)
+        else:
+            p = np.asarray(P0, dtype=np.float64)
+            if p.shape != (2,) and p.shape != (1, 2):
+                return None
+            px, py = p.reshape(2).tolist()
+            if not (math.isfinite(px) and math.isfinite(py)):
+                return None
+        tol = max(float(tol_N), self._tol_floor)
+        out = statics_point.solve_point(k, row, px, py, tol, max_iter)
+        if out is None:
+            return None
+        px, py, T, s, res, it = out
+        return Equilibrium(np.array([[px, py]]), np.array([T]),
+                           np.array([[not v > 0.0 for v in s]]), np.array([res]),
+                           np.array([res <= tol]), it)
+
+    def _solve_batch(self, free_length_mm, P0, tol_N, max_iter) -> Equilibrium:
+        lay, m, EA, w, law = self.layout, self.m, self.EA, self.weight, self.law
+        l0 = validation.as_rows(free_length_mm, m, "free_length_mm", positive=True)
+        n = l0.shape[0]
+        if self.cable_weight != 0.0:
+            return _solve_heavy(lay, l0, EA, w, self.cable_weight, P0, tol_N, max_iter)
+        if P0 is None:
+            start = trilateration(lay.anchors_mm, l0 * (1.0 + START_STRAIN))
+        else:
+            start = np.asarray(P0, dtype=np.float64)
+            if start.shape == (2,):
+                start = np.broadcast_to(start, (n, 2))
+            if start.shape != (n, 2) or not np.all(np.isfinite(start)):
+                raise ValueError(f"P0 must be finite with shape ({n}, 2) or (2,), got {start.shape}")
+        tol = max(float(tol_N), self._tol_floor)
+        P = np.empty((n, 2))
+        residual = np.empty(n)
+        T = np.empty((n, m))
+        taut = np.empty((n, m), dtype=bool)
+        iters = 0
+        l0T = np.ascontiguousarray(l0.T)
+        for lo in range(0, n, CHUNK_ROWS):
+            hi = min(n, lo + CHUNK_ROWS)
+            Pc, Tc, sc, residual[lo:hi], it = _solve_chunk(
+                lay, l0T[:, lo:hi], EA, w[0], w[1], start[lo:hi], tol, max_iter, law
+            )
+            P[lo:hi] = Pc
+            T[lo:hi] = Tc.T
+            taut[lo:hi] = (Tc > 0.0).T if law is not None and not law.linear else (sc > 0.0).T
+            iters = max(iters, it)
+        ok = np.isfinite(residual) & np.all(np.isfinite(P), axis=1)
+        if not ok.all():  # never hand out NaN: fall back to the start, flagged
+            P[~ok] = np.where(np.isfinite(start[~ok]), start[~ok], 0.0)
+            T[~ok] = 0.0
+            residual[~ok] = np.inf
+        conv = ok & (residual <= tol)
+        return Equilibrium(P, T, ~taut, residual, conv, iters)
+
+
+def _point_constants(lay: PulleyLayout, EA: np.ndarray, w: np.ndarray, law):
+    """:class:`cdpm_env.model.statics_point.PointConstants` of a rig (floats computed by the
+    same NumPy expressions as the batched solver's)."""
+    a = lay.anchors_mm
+    A = -2.0 * (a - a.mean(axis=0))
+    a2 = np.einsum("ij,ij->i", a, a)
+    c = None
+    if law is not None:
+        comp = np.broadcast_to(np.asarray(law.series_compliance_mm_per_N, dtype=np.float64),
+                               EA.shape)
+        c = tuple(comp.tolist()) if np.any(comp) else None
+
+    def tup(x):
+        return tuple(np.asarray(x, dtype=np.float64).tolist())
+
+    return statics_point.PointConstants(
+        ax=tup(a[:, 0]), ay=tup(a[:, 1]), radius=float(lay.radius_mm),
+        cx=tup(lay.centres_mm[:, 0]), cy=tup(lay.centres_mm[:, 1]), side=tup(lay.side),
+        hx=tup(np.cos(lay.beta_home)), hy=tup(np.sin(lay.beta_home)),
+        side_r=tup(lay.side * lay.radius_mm), EA=tup(EA), compliance=c,
+        wx=float(w[0]), wy=float(w[1]), c2=tup(a2 - a2.mean()), pinv_T=np.linalg.pinv(A).T,
+        strain=1.0 + START_STRAIN)
 
 
 def _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter) -> Equilibrium:

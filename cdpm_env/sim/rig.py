@@ -81,6 +81,37 @@ class RigResult:
     sag_mm: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class _FastConstants:
+    """A truth's per-cable constants as Python floats, for :meth:`Rig._quasi_static_one`."""
+
+    half_width: tuple
+    scale: tuple | None
+    reference: tuple | None
+    zero_length: tuple
+    EA: tuple
+    creep_ratio: float
+    creep_decay: float
+
+    @classmethod
+    def of(cls, truth: RigTruth, half_width, creep_law, period_s: float):
+        tr = truth.transmission
+        if np.any(np.asarray(tr.eccentricity_mm) != 0):
+            return None
+        m = truth.m
+
+        def tup(x):
+            return tuple(np.broadcast_to(np.asarray(x, dtype=np.float64), (m,)).tolist())
+
+        ratio = decay = 0.0
+        if creep_law is not None:
+            ratio = float(creep_law.ratio)
+            decay = float(np.exp(-float(period_s) / creep_law.time_s))  # as CreepLaw.history
+        return cls(tup(half_width), None if tr.ideal else tup(tr.scale),
+                   None if tr.ideal else tup(tr.reference_mm), tup(truth.zero_length_mm),
+                   tup(truth.EA_N), ratio, decay)
+
+
 def _in_simulation(method):
     """Run a rig method inside :func:`cdpm_env.sim.scenario.simulation` (the only place where a
     sealed truth may be read)."""
@@ -186,6 +217,8 @@ class Rig:
         #: quasi-static fidelity) or the simulated time it took (dynamic); reset only by ``reset(rested=True)``
         self.clock_s = 0.0
         self._creep = np.zeros(self.m)
+        self._solver_truth = None
+        self._fast = None
         if self._creep_law is not None or not self._law.is_plain:
             self._home_the_drives()
         self._creep_at_homing = self._creep.copy()
@@ -285,10 +318,20 @@ class Rig:
         if np.any(l0 <= 0):
             row = int(np.argwhere(l0 <= 0)[0, 0])
             raise ValueError(f"commands_mm {validation.row_label(row)} gives a non-positive free length")
-        eq = statics.solve_equilibrium(t.anchors_mm, l0, t.EA_N, t.weight_N, t.pulley_radius_mm,
-                                       P0=P0, law=self._law,
-                                       cable_weight_N_per_mm=t.cable_weight_N_per_mm)
-        return eq, l0
+        return self._statics().solve(l0, P0), l0
+
+    def _statics(self) -> statics.StaticsSolver:
+        """The truth's equilibrium solver, its constants computed once (rebuilt if the truth
+        object is replaced)."""
+        t = self.truth
+        if self._solver_truth is not t:
+            self._solver = statics.StaticsSolver(t.anchors_mm, t.EA_N, t.weight_N,
+                                                 t.pulley_radius_mm, law=self._law,
+                                                 cable_weight_N_per_mm=t.cable_weight_N_per_mm)
+            self._solver_truth = t
+            self._fast = _FastConstants.of(t, self._half_width, self._creep_law,
+                                           self.control_period_s)
+        return self._solver
 
     def _quasi_static(self, c: np.ndarray):
         """Friction, creep and the equilibria of the commands ``c`` in execution order.
@@ -301,6 +344,10 @@ class Rig:
         sequential definition (the contraction factor is about k phi dt l0 / (tau EA), ~1e-5 for
         li2023), until the history changes by less than ``CREEP_TOL_MM``; so one call or one
         call per row give the same numbers to the solver's tolerance."""
+        if c.shape[0] == 1 and self._statics().single_point:
+            out = self._quasi_static_one(c)
+            if out is not None:
+                return out
         delta, new_state = play_operator(c, self._half_width, self._play)
         law = self._creep_law
         if law is None or c.shape[0] == 0:
@@ -321,6 +368,57 @@ class Rig:
                 break
         eq, l0 = self._equilibrium(c, delta, x, P0=eq_b.position_mm)
         return eq, l0, new_state, x[-1]
+
+    def _quasi_static_one(self, c: np.ndarray):
+        """:meth:`_quasi_static` for one command (1, m), the same operations on Python floats
+        (the play operator's clamps, the transmission, the free length, one creep pass, which
+        for one row is the whole fixed point, and the single-point solver of
+        :class:`cdpm_env.model.statics.StaticsSolver`): the same numbers, bit for bit, without
+        NumPy's per-operation overhead. None where the batched path must decide (a drum
+        eccentricity, whose sine stays NumPy's; a point the single-point solver hands back)."""
+        k = self._fast
+        if k is None:
+            return None
+        solver = self._solver
+        cr = c[0].tolist()
+        last = self._play.last_command_mm.tolist()
+        d_prev = self._play.delta_mm.tolist()
+        delta = []
+        l0 = []
+        for i, ci in enumerate(cr):
+            bi = k.half_width[i]
+            # play operator (friction.play_operator): clamp c + delta, then clip delta to +-b
+            g = min(max(last[i] + d_prev[i], ci - bi), ci + bi) - ci
+            g = min(max(g, -bi), bi)
+            delta.append(g)
+            # l0 = g(c) + dl + delta (RigTruth.free_length_from_command)
+            paid = ci + k.scale[i] * (ci - k.reference[i]) if k.scale is not None else ci
+            l0.append((paid + k.zero_length[i]) + g)
+        new_state = PlayState(np.array(delta), c[0].copy())
+        law = self._creep_law
+        if law is None:
+            eq = self._solve_one(solver, l0, None)
+            return None if eq is None else (eq, np.array([l0]), new_state, None)
+        x0 = self._creep.tolist()
+        l0_b = [li + xi for li, xi in zip(l0, x0)]
+        eq_b = self._solve_one(solver, l0_b, None)
+        if eq_b is None:
+            return None
+        # CreepLaw.history for one move: x = (1 - a) x_ss + a x0, x_ss = phi T l0 / EA
+        a = k.creep_decay
+        x = [(1.0 - a) * (((k.creep_ratio * Ti) * (lb - xi)) / ea) + a * xi
+             for Ti, lb, xi, ea in zip(eq_b.tensions_N[0].tolist(), l0_b, x0, k.EA)]
+        l0_x = [li + xi for li, xi in zip(l0, x)]
+        eq = self._solve_one(solver, l0_x, eq_b.position_mm)
+        if eq is None:
+            return None
+        return eq, np.array([l0_x]), new_state, np.array(x)
+
+    @staticmethod
+    def _solve_one(solver, l0: list, P0):
+        if not all(v > 0.0 for v in l0):
+            raise ValueError(f"commands_mm {validation.row_label(0)} gives a non-positive free length")
+        return solver.solve_row(l0, P0)
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
         return validation.as_commands(commands_mm, self.m, "commands_mm", allow_single=False,
