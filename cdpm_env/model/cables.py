@@ -199,29 +199,42 @@ def geometry_cable_major(lay: PulleyLayout, px: np.ndarray, py: np.ndarray):
         return lam.T, u[..., 0].T, u[..., 1].T, t.T
     r = lay.radius_mm
     C = lay.centres_mm
+    # the formulas of _geometry, evaluated in place (a few buffers instead of ~30 temporaries;
+    # every element sees the same operations in the same order)
     ex = px[None, :] - C[:, 0:1]
     ey = py[None, :] - C[:, 1:2]
     d2 = ex * ex
-    d2 += ey * ey
+    tmp = np.multiply(ey, ey)
+    d2 += tmp
     d = np.sqrt(d2)
-    if np.any(d <= r):
+    if d.min(initial=np.inf) <= r:
         raise ValueError("a point lies inside a pulley (distance to its centre <= radius)")
-    inv = 1.0 / d
+    inv = np.divide(1.0, d)
     ex *= inv
     ey *= inv
     d2 -= r * r
     t = np.sqrt(d2, out=d2)
-    cos_a = r * inv
     sin_a = t * inv
     sin_a *= lay.side[:, None]
-    cx = cos_a * ex - sin_a * ey
-    cy = cos_a * ey + sin_a * ex
+    cos_a = np.multiply(inv, r, out=inv)
+    cx = cos_a * ex
+    cx -= np.multiply(sin_a, ey, out=tmp)
+    cy = cos_a * ey
+    cy += np.multiply(sin_a, ex, out=tmp)
     hx = np.cos(lay.beta_home)[:, None]
     hy = np.sin(lay.beta_home)[:, None]
-    dbeta = np.arctan2(hx * cy - hy * cx, hx * cx + hy * cy)
+    num = cy * hx
+    num -= np.multiply(cx, hy, out=tmp)
+    den = np.multiply(cx, hx, out=cos_a)
+    den += np.multiply(cy, hy, out=tmp)
+    dbeta = np.arctan2(num, den, out=num)
     dbeta *= (lay.side * r)[:, None]
-    lam = t - dbeta
-    inv_t = 1.0 / t
-    ux = (r * cx - d * ex) * inv_t
-    uy = (r * cy - d * ey) * inv_t
+    lam = np.subtract(t, dbeta, out=dbeta)
+    inv_t = np.divide(1.0, t, out=sin_a)
+    cx *= r
+    cx -= np.multiply(d, ex, out=ex)
+    ux = np.multiply(cx, inv_t, out=cx)
+    cy *= r
+    cy -= np.multiply(d, ey, out=ey)
+    uy = np.multiply(cy, inv_t, out=cy)
     return lam, ux, uy, t

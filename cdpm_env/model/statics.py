@@ -345,6 +345,24 @@ class StaticsSolver:
         or ``P0`` is not valid input (the batched :meth:`solve` then refuses it), or the
         point needs the batched solver (a point inside a pulley, a division by zero, no finite
         result). A caller that gets None calls :meth:`solve`."""
+        if P0 is not None:
+            p = np.asarray(P0, dtype=np.float64)
+            if p.shape != (2,) and p.shape != (1, 2):
+                return None
+            P0 = p.reshape(2).tolist()
+        out = self.solve_row_floats(free_length_mm, P0, tol_N, max_iter=max_iter)
+        if out is None:
+            return None
+        px, py, T, s, res, it, conv = out
+        return Equilibrium(np.array([[px, py]]), np.array([T]),
+                           np.array([[not v > 0.0 for v in s]]), np.array([res]),
+                           np.array([conv]), it)
+
+    def solve_row_floats(self, free_length_mm: list, P0: list | None = None,
+                         tol_N: float = 1e-9, *, max_iter: int = 60):
+        """:meth:`solve_row` as Python floats: ``(x_mm, y_mm, tensions_N (list), stretch_mm
+        (list; 0 where slack), residual_N, iterations, converged)``, or None (as there); ``P0``
+        a start [x, y] or None."""
         k = self._point
         row = free_length_mm
         if k is None or len(row) != self.m or not all(0.0 < v < math.inf for v in row):
@@ -352,20 +370,14 @@ class StaticsSolver:
         if P0 is None:
             px, py = statics_point.start(k, row)
         else:
-            p = np.asarray(P0, dtype=np.float64)
-            if p.shape != (2,) and p.shape != (1, 2):
-                return None
-            px, py = p.reshape(2).tolist()
+            px, py = P0
             if not (math.isfinite(px) and math.isfinite(py)):
                 return None
         tol = max(float(tol_N), self._tol_floor)
         out = statics_point.solve_point(k, row, px, py, tol, max_iter)
         if out is None:
             return None
-        px, py, T, s, res, it = out
-        return Equilibrium(np.array([[px, py]]), np.array([T]),
-                           np.array([[not v > 0.0 for v in s]]), np.array([res]),
-                           np.array([res <= tol]), it)
+        return (*out, out[4] <= tol)
 
     def _solve_batch(self, free_length_mm, P0, tol_N, max_iter) -> Equilibrium:
         lay, m, EA, w, law = self.layout, self.m, self.EA, self.weight, self.law

@@ -24,7 +24,7 @@ or flags exactly as before.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,10 +62,18 @@ class PointConstants:
     c2: tuple
     pinv_T: np.ndarray
     strain: float
+    #: derived in __post_init__: radius^2, and per cable (cx, cy, side, hx, hy, side_r)
+    radius_sq: float = field(default=0.0, init=False)
+    pulleys: tuple = field(default=(), init=False)
 
     @property
     def m(self) -> int:
         return len(self.ax)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "radius_sq", self.radius * self.radius)
+        object.__setattr__(self, "pulleys", tuple(zip(self.cx, self.cy, self.side, self.hx,
+                                                      self.hy, self.side_r)))
 
 
 def _evaluate(k: PointConstants, px: float, py: float, l0, kk):
@@ -78,26 +86,25 @@ def _evaluate(k: PointConstants, px: float, py: float, l0, kk):
     Fx = Fy = Vs = TL = G = Hxx = Hxy = Hyy = -0.0
     T = []
     s = []
-    r = k.radius
     sqrt = math.sqrt
+    r = k.radius
     if r == 0.0:
-        for i in range(len(l0)):
-            ux = k.ax[i] - px
-            uy = k.ay[i] - py
-            lam = sqrt(ux * ux + uy * uy)
-            inv = 1.0 / lam
+        for axi, ayi, li, ki in zip(k.ax, k.ay, l0, kk):
+            ux = axi - px
+            uy = ayi - py
+            t = sqrt(ux * ux + uy * uy)
+            inv = 1.0 / t
             ux *= inv
             uy *= inv
-            si = lam - l0[i]
+            si = t - li
             if si < 0.0:
                 si = 0.0
-            ki = kk[i]
             Ti = ki * si
             Vs += Ti * si
             Fx += Ti * ux
             Fy += Ti * uy
-            TL += Ti * lam
-            g = Ti / lam
+            TL += Ti * t
+            g = Ti / t
             q = (ki if si > 0.0 else 0.0) - g
             G += g
             qx = q * ux
@@ -108,10 +115,10 @@ def _evaluate(k: PointConstants, px: float, py: float, l0, kk):
             s.append(si)
     else:
         atan2 = math.atan2
-        rr = r * r
-        for i in range(len(l0)):
-            ex = px - k.cx[i]
-            ey = py - k.cy[i]
+        rr = k.radius_sq
+        for (cxi, cyi, side, hx, hy, sr), li, ki in zip(k.pulleys, l0, kk):
+            ex = px - cxi
+            ey = py - cyi
             d2 = ex * ex + ey * ey
             d = sqrt(d2)
             if d <= r:
@@ -121,19 +128,15 @@ def _evaluate(k: PointConstants, px: float, py: float, l0, kk):
             ey *= inv
             t = sqrt(d2 - rr)
             cos_a = r * inv
-            sin_a = (t * inv) * k.side[i]
+            sin_a = (t * inv) * side
             cx = cos_a * ex - sin_a * ey
             cy = cos_a * ey + sin_a * ex
-            hx = k.hx[i]
-            hy = k.hy[i]
-            lam = t - atan2(hx * cy - hy * cx, hx * cx + hy * cy) * k.side_r[i]
-            inv_t = 1.0 / t
-            ux = (r * cx - d * ex) * inv_t
-            uy = (r * cy - d * ey) * inv_t
-            si = lam - l0[i]
+            si = (t - atan2(hx * cy - hy * cx, hx * cx + hy * cy) * sr) - li
             if si < 0.0:
                 si = 0.0
-            ki = kk[i]
+            inv = 1.0 / t
+            ux = (r * cx - d * ex) * inv
+            uy = (r * cy - d * ey) * inv
             Ti = ki * si
             Vs += Ti * si
             Fx += Ti * ux

@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -396,31 +397,40 @@ class Rig:
             l0.append((paid + k.zero_length[i]) + g)
         new_state = PlayState(np.array(delta), c[0].copy())
         law = self._creep_law
-        if law is None:
-            eq = self._solve_one(solver, l0, None)
-            return None if eq is None else (eq, np.array([l0]), new_state, None)
-        x0 = self._creep.tolist()
-        l0_b = [li + xi for li, xi in zip(l0, x0)]
-        eq_b = self._solve_one(solver, l0_b, None)
-        if eq_b is None:
+        x = None
+        if law is not None:
+            x0 = self._creep.tolist()
+            l0_b = [li + xi for li, xi in zip(l0, x0)]
+            eq_b = self._solve_one(solver, l0_b, None)
+            if eq_b is None:
+                return None
+            # CreepLaw.history for one move: x = (1 - a) x_ss + a x0, x_ss = phi T l0 / EA
+            a = k.creep_decay
+            x = [(1.0 - a) * (((k.creep_ratio * Ti) * (lb - xi)) / ea) + a * xi
+                 for Ti, lb, xi, ea in zip(eq_b[2], l0_b, x0, k.EA)]
+            l0 = [li + xi for li, xi in zip(l0, x)]
+            out = self._solve_one(solver, l0, eq_b[:2])
+        else:
+            out = self._solve_one(solver, l0, None)
+        if out is None:
             return None
-        # CreepLaw.history for one move: x = (1 - a) x_ss + a x0, x_ss = phi T l0 / EA
-        a = k.creep_decay
-        x = [(1.0 - a) * (((k.creep_ratio * Ti) * (lb - xi)) / ea) + a * xi
-             for Ti, lb, xi, ea in zip(eq_b.tensions_N[0].tolist(), l0_b, x0, k.EA)]
-        l0_x = [li + xi for li, xi in zip(l0, x)]
-        eq = self._solve_one(solver, l0_x, eq_b.position_mm)
-        if eq is None:
-            return None
-        return eq, np.array([l0_x]), new_state, np.array(x)
+        px, py, T, st, res, it, conv = out
+        eq = statics.Equilibrium(np.array([[px, py]]), np.array([T]),
+                                 np.array([[not v > 0.0 for v in st]]), np.array([res]),
+                                 np.array([conv]), it)
+        return eq, np.array([l0]), new_state, None if x is None else np.array(x)
 
     @staticmethod
     def _solve_one(solver, l0: list, P0):
         if not all(v > 0.0 for v in l0):
             raise ValueError(f"commands_mm {validation.row_label(0)} gives a non-positive free length")
-        return solver.solve_row(l0, P0)
+        return solver.solve_row_floats(l0, P0)
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
+        if (type(commands_mm) is np.ndarray and commands_mm.dtype == np.float64
+                and commands_mm.shape == (1, self.m)
+                and all(0.0 < v < math.inf for v in commands_mm[0].tolist())):
+            return commands_mm.copy()  # one valid command: what as_commands returns
         return validation.as_commands(commands_mm, self.m, "commands_mm", allow_single=False,
                                       copy=True)
 
@@ -438,11 +448,14 @@ class Rig:
         n = c.shape[0]
         creep = None
         sag = None
-        mask = np.asarray(measure)
-        if mask.dtype != np.bool_ or mask.shape not in ((), (n,)):
-            raise ValueError(f"measure must be a bool or a bool mask of shape ({n},), got "
-                             f"{mask.dtype} of shape {mask.shape}")
-        mask = np.broadcast_to(mask, (n,))
+        if measure is True:
+            mask = None  # every row
+        else:
+            mask = np.asarray(measure)
+            if mask.dtype != np.bool_ or mask.shape not in ((), (n,)):
+                raise ValueError(f"measure must be a bool or a bool mask of shape ({n},), got "
+                                 f"{mask.dtype} of shape {mask.shape}")
+            mask = np.broadcast_to(mask, (n,))
         if self.fidelity == "kinematic":
             P, T, slack, conv, l0 = self._kinematic(c)
             new_state = self._play
@@ -477,13 +490,14 @@ class Rig:
             self._creep = creep
         if n:
             self.clock_s = float(times[-1])
-        measured = np.full((n, 2), np.nan)
-        detected = np.zeros(n, dtype=bool)
-        k = int(mask.sum())
+        k = n if mask is None else int(mask.sum())
         if k == n:  # the whole batch: the noise stream as before masks existed
             measured, detected = self._measure(P)
-        elif k:
-            measured[mask], detected[mask] = self._measure(P[mask])
+        else:
+            measured = np.full((n, 2), np.nan)
+            detected = np.zeros(n, dtype=bool)
+            if k:
+                measured[mask], detected[mask] = self._measure(P[mask])
         self.measurements += k
         return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times,
                          sag)
