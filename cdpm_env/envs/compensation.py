@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -379,6 +380,10 @@ class CompensationEnv(gym.Env):
         return obs
 
     def _check_action(self, action) -> tuple[np.ndarray, bool]:
+        if type(action) is np.ndarray and action.shape == self.action_space.shape:
+            a = action.astype(np.float64)
+            if all(-1.0 <= v <= 1.0 for v in a.tolist()):  # finite and in range: as below
+                return a, False
         # check the shape before any reshape: a (2, 2) or (1, 4) action must not be silently
         # flattened into m cable corrections
         if np.shape(action) != self.action_space.shape:
@@ -401,7 +406,7 @@ class CompensationEnv(gym.Env):
 
     def _execute(self, k: int, command: np.ndarray):
         """Run the command on the rig: (position, measured, tensions, slack, fault or "")."""
-        if np.any(command <= 0):
+        if any(v <= 0.0 for v in command.tolist()):
             bad = (np.flatnonzero(command <= 0) + 1).tolist()
             fault = (f"target {k + 1}: the command would make the drive length of cable(s) "
                      f"{bad} <= 0 ({command.round(3).tolist()} mm); not executed")
@@ -438,7 +443,7 @@ class CompensationEnv(gym.Env):
         true_xy = position - target
         # a camera dropout (docs/physics.md): the error is unknown (NaN in info); the observation
         # keeps the last detected error and the reward is minus that error (never NaN)
-        detected = bool(np.all(np.isfinite(measured)))
+        detected = all(math.isfinite(v) for v in measured.tolist())
         error = float(np.hypot(err_xy[0], err_xy[1])) if detected else float("nan")
         if detected:
             self._last_error_xy = err_xy

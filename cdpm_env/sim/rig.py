@@ -209,6 +209,7 @@ class Rig:
         self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
         self.measurements = 0
         self._hull = validation.hull_equations(self.truth.anchors_mm)
+        self._hull_rows = tuple(tuple(row) for row in self._hull.tolist())
         self._half_width = self.truth.friction_half_width_mm
         self._law = self.truth.cable_law
         self._creep_law = self.truth.creep
@@ -470,19 +471,11 @@ class Rig:
         else:
             P, T, slack, conv, l0, new_state, times = self._run_dynamic(c)
             what = "did not come to rest"
-        inside = self._inside(P)
-        all_slack = np.all(slack, axis=1)
-        ok = conv & inside & ~all_slack
-        messages = [""] * n
-        for k in np.flatnonzero(~ok):  # only the faulty rows get a message
-            if all_slack[k]:
-                messages[k] = f"{validation.row_label(k)}: every cable is slack (end-effector at {P[k].tolist()})"
-            elif not inside[k]:
-                messages[k] = (
-                    f"{validation.row_label(k)}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
-                )
-            else:
-                messages[k] = f"{validation.row_label(k)}: {what}"
+        if n == 1 and self._inside_one(P) and conv[0] and not all(slack[0].tolist()):
+            ok = np.ones(1, dtype=bool)  # one command, at rest inside the frame: no message
+            messages = [""]
+        else:
+            ok, messages = self._faults(P, slack, conv, what)
         if self.on_fault == "raise" and not ok.all():
             raise RigFault(messages[int(np.flatnonzero(~ok)[0])])
         self._play = new_state
@@ -501,6 +494,33 @@ class Rig:
         self.measurements += k
         return RigResult(c, l0, P, measured, T, slack, ok, tuple(messages), detected, times,
                          sag)
+
+    def _inside_one(self, P: np.ndarray) -> bool:
+        """The first row of ``P`` is inside the frame: a Python pre-test that is certain when
+        every facet distance is below -1e-6 mm (the hull test's rounding is ~1e-13 mm), else
+        :meth:`_inside` decides."""
+        px, py = P[0].tolist()
+        if all((nx * px + ny * py) + c0 < -1e-6 for nx, ny, c0 in self._hull_rows):
+            return True
+        return bool(self._inside(P[:1])[0])
+
+    def _faults(self, P, slack, conv, what: str):
+        """(ok (n,), messages) of an executed batch: a message for each faulty row."""
+        n = P.shape[0]
+        inside = self._inside(P)
+        all_slack = np.all(slack, axis=1)
+        ok = conv & inside & ~all_slack
+        messages = [""] * n
+        for k in np.flatnonzero(~ok):  # only the faulty rows get a message
+            if all_slack[k]:
+                messages[k] = f"{validation.row_label(k)}: every cable is slack (end-effector at {P[k].tolist()})"
+            elif not inside[k]:
+                messages[k] = (
+                    f"{validation.row_label(k)}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
+                )
+            else:
+                messages[k] = f"{validation.row_label(k)}: {what}"
+        return ok, messages
 
     def _measure(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The camera: Gaussian noise, then (only when the sensor has them, so that a plain
