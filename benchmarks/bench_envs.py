@@ -5,13 +5,17 @@
 Each env is made with ``gymnasium.make`` (so through the TimeLimit, OrderEnforcing and
 PassiveEnvChecker wrappers a user gets), on a fixed rig, and stepped with uniform random actions
 drawn beforehand (``default_rng(0)``), resetting at every episode end; the reset time is included.
-Reports the best of ``--repeats`` runs in steps per second. Goals (issue #14):
-Compensation-v0 >= 5,000 steps/s, CompensationDynamic-v0 >= 1,000 steps/s.
+Reports the best of ``--repeats`` runs in steps per second, by the wall clock and by the process's
+CPU time (``time.process_time``, less sensitive to other jobs on a shared machine), each with its
+ratio to Pendulum-v1 measured in the same run, and the load average. Goals (issue #14):
+Compensation-v0 >= 5,000 steps/s, CompensationDynamic-v0 >= 1,000 steps/s, i.e. (Pendulum-v1
+did 30,471 steps/s in the issue's run) >= 0.164 and >= 0.033 of Pendulum's rate.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import gymnasium as gym
@@ -28,21 +32,23 @@ CASES = (
 )
 
 
-def steps_per_s(env_id: str, kwargs: dict, steps: int, repeats: int) -> float:
+def steps_per_s(env_id: str, kwargs: dict, steps: int, repeats: int) -> tuple[float, float]:
+    """(wall-clock, CPU-time) steps per second, the best of ``repeats`` runs each."""
     env = gym.make(env_id, **kwargs)
     actions = np.random.default_rng(0).uniform(
         env.action_space.low, env.action_space.high, size=(steps, *env.action_space.shape)
     ).astype(np.float32)
-    best = 0.0
+    best_wall = best_cpu = 0.0
     for _ in range(repeats):
         env.reset(seed=0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for a in actions:
             _, _, terminated, truncated, _ = env.step(a)
             if terminated or truncated:
                 env.reset()
-        best = max(best, steps / (time.perf_counter() - t0))
-    return best
+        best_wall = max(best_wall, steps / (time.perf_counter() - t0))
+        best_cpu = max(best_cpu, steps / max(time.process_time() - c0, 1e-9))
+    return best_wall, best_cpu
 
 
 def main(argv=None) -> None:
@@ -50,11 +56,16 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=5000)
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args(argv)
+    print(f"load average before: {os.getloadavg()[0]:.2f}")
+    ref = None
     for env_id, kwargs in CASES:
         n = args.steps if "Dynamic" not in env_id else max(1, args.steps // 5)
-        rate = steps_per_s(env_id, kwargs, n, args.repeats)
+        wall, cpu = steps_per_s(env_id, kwargs, n, args.repeats)
+        ref = ref or (wall, cpu)
         extra = "".join(f" {k}={v}" for k, v in kwargs.items())
-        print(f"{env_id}{extra}: {rate:,.0f} steps/s")
+        print(f"{env_id}{extra}: {wall:,.0f} steps/s ({wall / ref[0]:.3f} of Pendulum-v1), "
+              f"CPU time {cpu:,.0f} steps/s ({cpu / ref[1]:.3f})")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

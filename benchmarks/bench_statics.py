@@ -2,6 +2,9 @@
 
     OPENBLAS_NUM_THREADS=1 python -m benchmarks.bench_statics [--n 200000] [--n-scipy 300]
 
+Also ``run_single``: one equilibrium per call (an env step's workload), the kept
+:class:`cdpm_env.model.statics.StaticsSolver` against the batched solver on one-row batches.
+
 Workload: a li2023 truth (exit-point and zero-length errors of 3 mm, EA 5000 N +- 5 %), nominal
 pretension commands for points uniform in +-600 x +-900 mm (most of the frame, some cables slack
 near the edges), 1e-9 N tolerance. The batched solver runs on all ``--n`` points (best of
@@ -123,6 +126,47 @@ def run_effects(n: int = 200_000, repeats: int = 3) -> dict:
     }
 
 
+def run_single(n: int = 2000, repeats: int = 3) -> dict:
+    """One equilibrium per call, as an env step or a single executed command needs it: the li2023
+    rig of seed 0 with every effect on (pulley radius, series law), ``n`` free lengths of the
+    ``run_effects`` workload solved one row at a time by a kept
+    :class:`cdpm_env.model.statics.StaticsSolver` (the single-point path on Python floats), by
+    :func:`solve_equilibrium` per call (the constants rebuilt each time), and by the batched
+    solver on the same one-row batches (the path every one-row call took before), in the same
+    run; the three give the same numbers bit for bit (checked here)."""
+    from cdpm_env.model.statics import StaticsSolver
+    from cdpm_env.sim.rig import Rig
+
+    rig = Rig("li2023", truth_seed=0)
+    t = rig.truth
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-600, 600, n), rng.uniform(-900, 900, n)])
+    l0 = t.free_length_from_command(rig.mechanism.nominal_command(P))
+    inside = rig.mechanism.contains(P, margin_mm=50.0)
+    rows = [l0[i:i + 1] for i in np.flatnonzero(inside)]
+    law = t.cable_law
+    solver = StaticsSolver(t.anchors_mm, t.EA_N, t.weight_N, t.pulley_radius_mm, law=law)
+
+    def per_call(row):
+        return solve_equilibrium(t.anchors_mm, row, t.EA_N, t.weight_N, t.pulley_radius_mm, law=law)
+
+    cases = {"kept solver": solver.solve, "solve_equilibrium per call": per_call,
+             "batched solver, one-row batches": lambda row: solver._solve_batch(row, None, 1e-9, 60)}
+    best = {}
+    out = {}
+    for name, f in cases.items():
+        out[name] = np.vstack([f(row).position_mm for row in rows])
+        best[name] = np.inf
+        for _ in range(repeats):
+            c0 = time.process_time()
+            for row in rows:
+                f(row)
+            best[name] = min(best[name], time.process_time() - c0)
+    ref = out["batched solver, one-row batches"]
+    return {"rows": len(rows), "eq_per_s_cpu": {k: len(rows) / v for k, v in best.items()},
+            "bit_identical": all(np.array_equal(v, ref) for v in out.values())}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=200_000)
@@ -143,6 +187,12 @@ def main(argv=None) -> None:
           f"{e['effects_over_plain']:.2f}")
     print(f"li2023 rig.execute with every effect: {e['rig_execute_rows_per_s']:12.0f} rows/s "
           f"({e['rig_rows']} rows: transmission, friction play, creep fixed-point passes)")
+    s = run_single(repeats=args.repeats)
+    base = s["eq_per_s_cpu"]["batched solver, one-row batches"]
+    for name, rate in s["eq_per_s_cpu"].items():
+        print(f"one row per call, {name}: {rate:10.0f} equilibria/s of CPU time "
+              f"({rate / base:.1f} x the one-row batches; {s['rows']} rows)")
+    print(f"one row per call: the three bit for bit the same: {s['bit_identical']}")
 
 
 if __name__ == "__main__":
