@@ -82,6 +82,15 @@ def trilateration(anchors_mm: np.ndarray, lengths_mm: np.ndarray) -> np.ndarray:
     return b @ M.T
 
 
+def _cable_sum(a: np.ndarray) -> np.ndarray:
+    """``a.sum(axis=0)`` of a cable-major (m, n) array, as NumPy adds the rows (one after the
+    other, bit for bit), without the reduction machinery's overhead."""
+    out = a[0] + a[1] if a.shape[0] > 1 else a[0].copy()
+    for i in range(2, a.shape[0]):
+        out += a[i]
+    return out
+
+
 def _evaluate(lay, ax, ay, px, py, l0, kk, law=None):
     """Geometry, tensions and force sums at positions ``px``, ``py`` (n,).
 
@@ -108,16 +117,16 @@ def _evaluate(lay, ax, ay, px, py, l0, kk, law=None):
         np.maximum(s, 0.0, out=s)
         T = kk * s
         tmp = T * s
-        Vs = tmp.sum(axis=0)
+        Vs = _cable_sum(tmp)
         Vs *= 0.5
     else:
         T, s, e = law.tension(lam, l0, kk)
-        Vs = e.sum(axis=0)
+        Vs = _cable_sum(e)
         tmp = np.empty_like(T)
     np.multiply(T, ux, out=tmp)
-    Fx = tmp.sum(axis=0)
+    Fx = _cable_sum(tmp)
     np.multiply(T, uy, out=tmp)
-    Fy = tmp.sum(axis=0)
+    Fy = _cable_sum(tmp)
     return lam, ux, uy, t, T, s, Fx, Fy, Vs
 
 
@@ -127,20 +136,20 @@ def _newton_step(kk, ux, uy, t, T, s, fn, Fx, Fy, active, linear=True):
 
     H = sum (k_taut - g) u u^T + sum(g) I with g = T / t, mu = |F| / REG_LENGTH_MM; k_taut is
     k where the cable is taut (linear law) or the law's tangent stiffness ``s``."""
-    TL = (T * t).sum(axis=0)
+    TL = _cable_sum((T * t))
     g = T / t
     q = np.multiply(kk, s > 0.0) if linear else s.copy()
     q -= g
-    G = g.sum(axis=0)
+    G = _cable_sum(g)
     G += fn * (1.0 / REG_LENGTH_MM)
     qx = np.multiply(q, ux, out=g)
     tmp = qx * ux
-    Hxx = tmp.sum(axis=0)
+    Hxx = _cable_sum(tmp)
     np.multiply(qx, uy, out=tmp)
-    Hxy = tmp.sum(axis=0)
+    Hxy = _cable_sum(tmp)
     q *= uy
     q *= uy
-    Hyy = q.sum(axis=0)
+    Hyy = _cable_sum(q)
     Hxx += G
     Hyy += G
     det = Hxx * Hyy - Hxy * Hxy
