@@ -105,7 +105,7 @@ def _generic(rig: Rig) -> Rig:
     """``rig`` with its one-command path switched off (every command through the batched
     quasi-static code)."""
     rig._statics()
-    rig._fast = None
+    rig._fast = None  # kept until the truth, its laws or the control period change
     return rig
 
 

@@ -219,7 +219,7 @@ class Rig:
         #: quasi-static fidelity) or the simulated time it took (dynamic); reset only by ``reset(rested=True)``
         self.clock_s = 0.0
         self._creep = np.zeros(self.m)
-        self._solver_truth = None
+        self._solver_key = None
         self._fast = None
         if self._creep_law is not None or not self._law.is_plain:
             self._home_the_drives()
@@ -323,16 +323,17 @@ class Rig:
         return self._statics().solve(l0, P0), l0
 
     def _statics(self) -> statics.StaticsSolver:
-        """The truth's equilibrium solver, its constants computed once (rebuilt if the truth
-        object is replaced)."""
-        t = self.truth
-        if self._solver_truth is not t:
+        """The truth's equilibrium solver, its constants computed once (rebuilt, with the
+        one-command constants, when the truth, its laws or the control period are replaced)."""
+        key = (self.truth, self._law, self._creep_law, self._half_width, self.control_period_s)
+        if self._solver_key is None or any(a is not b for a, b in zip(key, self._solver_key)):
+            t = self.truth
             self._solver = statics.StaticsSolver(t.anchors_mm, t.EA_N, t.weight_N,
                                                  t.pulley_radius_mm, law=self._law,
                                                  cable_weight_N_per_mm=t.cable_weight_N_per_mm)
-            self._solver_truth = t
             self._fast = _FastConstants.of(t, self._half_width, self._creep_law,
                                            self.control_period_s)
+            self._solver_key = key
         return self._solver
 
     def _quasi_static(self, c: np.ndarray):
