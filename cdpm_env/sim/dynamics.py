@@ -178,11 +178,10 @@ class CableForces:
         """The spring part of cable i's tension at the last evaluated state (no damping), N."""
         return self.spring[i]
 
-    # -- the velocity function ---------------------------------------------------------------
-    def __call__(self, body: pymunk.Body, gravity, damping: float, dt: float) -> None:
-        p = body.position
-        v = body.velocity
-        px, py, vx, vy = p.x, p.y, v.x, v.y
+    # -- the forces ------------------------------------------------------------------------
+    def force_N(self, px: float, py: float, vx: float, vy: float) -> tuple[float, float]:
+        """Net cable force (N, x and y) on the body at position P and velocity v; sets
+        ``tensions``, ``spring`` and ``slack`` of this evaluation."""
         lam, ux, uy, _ = self.geometry(px, py)
         fx = -self.cb * vx
         fy = -self.cb * vy
@@ -190,8 +189,9 @@ class CableForces:
         tens = self.tensions
         spring = self.spring
         slack = self.slack
+        l0s = self.l0
         for i in range(self.m):
-            l0 = self.l0[i]
+            l0 = l0s[i]
             stretch = lam[i] - l0
             if stretch > 0.0:
                 rate = -(ux[i] * vx + uy[i] * vy)  # d lambda / dt = -u . v
@@ -210,6 +210,13 @@ class CableForces:
                 tens[i] = 0.0
                 spring[i] = 0.0
                 slack[i] = True
+        return fx, fy
+
+    # -- the velocity function ---------------------------------------------------------------
+    def __call__(self, body: pymunk.Body, gravity, damping: float, dt: float) -> None:
+        p = body.position
+        v = body.velocity
+        fx, fy = self.force_N(p.x, p.y, v.x, v.y)
         body.force = (fx * N_TO_PYMUNK, fy * N_TO_PYMUNK)
         pymunk.Body.update_velocity(body, gravity, damping, dt)
 
@@ -230,6 +237,35 @@ class CableForces:
         uu = u[:, :, None] * u[:, None, :]
         K = np.einsum("i,ijk->jk", k, uu) + np.einsum("i,ijk->jk", T / t, np.eye(2)[None] - uu)
         return T, F, K
+
+
+    def static_scalar(self, px: float, py: float) -> tuple:
+        """:meth:`static_state` in scalars (the 2 x 2 case written out, ~10x faster than the
+        numpy form at this size): ``(Fx, Fy, Kxx, Kxy, Kyy, T, k, ux, uy, stretch)`` with the
+        net spring force (N), the stiffness -dF/dP (N/mm), and per cable (lists) the spring
+        tension T, the axial stiffness k (0 when slack), u and the stretch lambda - l0 (mm)."""
+        lam, ux, uy, tl = self.geometry(px, py)
+        Fx = Fy = Kxx = Kxy = Kyy = 0.0
+        T = [0.0] * self.m
+        k = [0.0] * self.m
+        stretch = [0.0] * self.m
+        for i in range(self.m):
+            l0 = self.l0[i]
+            s = lam[i] - l0
+            stretch[i] = s
+            if s > 0.0:
+                ki = self.EA[i] / l0 if self.plain else 1.0 / (l0 / self.EA[i] + self.compliance[i])
+                Ti = ki * s
+                k[i] = ki
+                T[i] = Ti
+                x, y = ux[i], uy[i]
+                Fx += Ti * x
+                Fy += Ti * y
+                g = Ti / tl[i]
+                Kxx += ki * x * x + g * (1.0 - x * x)
+                Kxy += (ki - g) * x * y
+                Kyy += ki * y * y + g * (1.0 - y * y)
+        return Fx, Fy, Kxx, Kxy, Kyy, T, k, ux, uy, stretch
 
 
 def _play_step(delta: list, last: list, command: list, half_width: list) -> None:
@@ -310,6 +346,7 @@ class DynamicSimulator:
         self.damping_N_s_per_mm = float(damping_N_s_per_mm)
         self.gravity = bool(gravity)
         self.weight_N = weight_of(self.mass_kg) if gravity else np.zeros(2)
+        self._weight = [float(w) for w in self.weight_N]
 
         self.space = pymunk.Space()
         self.space.gravity = (0.0, -GRAVITY_MM_S2 if gravity else 0.0)
@@ -338,6 +375,13 @@ class DynamicSimulator:
         self._creep = [0.0] * m
         self.body.velocity_func = self.forces
         self.space.add(self.body)
+        #: the integrator's constants: pymunk's symplectic Euler with these exact operations
+        self._m_inv = 1.0 / self.mass_kg
+        self._gravity_mm_s2 = (0.0, -GRAVITY_MM_S2 if gravity else 0.0)
+        #: the body's state (px, py, vx, vy) in mm, mm/s while the cables are straight (the
+        #: integrator of :meth:`_integrate` holds it; the pymunk body is synchronised at the
+        #: end of every call); with chains the pymunk body holds it
+        self._pv = [0.0, 0.0, 0.0, 0.0]
         self._b = self.half_width_mm.tolist()
         # stability of the (symplectic Euler) integrator needs omega * h < 2; keep omega * h
         # <= omega_dt_max with omega the highest natural frequency at the home pose
@@ -416,6 +460,7 @@ class DynamicSimulator:
         self.body.position = (float(p[0]), float(p[1]))
         self.body.velocity = (float(v[0]), float(v[1]))
         self.body.force = (0.0, 0.0)
+        self._pv = [float(p[0]), float(p[1]), float(v[0]), float(v[1])]
         if creep_mm is not None:
             self._creep = np.broadcast_to(np.asarray(creep_mm, dtype=np.float64), (self.m,)).tolist()
         delta, last = _parse_friction_state(friction_state, self.m)
@@ -437,15 +482,29 @@ class DynamicSimulator:
         """Simulated time since :meth:`reset`, s."""
         return self.substeps * self.dt_s
 
+    def _state(self) -> tuple[float, float, float, float]:
+        """(px, py, vx, vy) of the end-effector now, mm and mm/s."""
+        if self.chains is None:
+            return tuple(self._pv)
+        p = self.body.position
+        v = self.body.velocity
+        return p.x, p.y, v.x, v.y
+
+    def _sync_body(self) -> None:
+        """Straight cables: the integrator's state into the pymunk body (which then holds the
+        same numbers as if pymunk had stepped it)."""
+        if self.chains is None:
+            px, py, vx, vy = self._pv
+            self.body.position = (px, py)
+            self.body.velocity = (vx, vy)
+
     @property
     def position_mm(self) -> np.ndarray:
-        p = self.body.position
-        return np.array([p.x, p.y])
+        return np.array(self._state()[:2])
 
     @property
     def velocity_mm_s(self) -> np.ndarray:
-        v = self.body.velocity
-        return np.array([v.x, v.y])
+        return np.array(self._state()[2:])
 
     @property
     def command_mm(self) -> np.ndarray | None:
@@ -523,15 +582,39 @@ class DynamicSimulator:
             f.l0[i] = base + x
             self._creep[i] = x
 
+    def _integrate(self, n_steps: int, h: float) -> None:
+        """``n_steps`` steps of ``h`` seconds of the straight-cable body with the free lengths
+        held: exactly the arithmetic of a pymunk step with :class:`CableForces` as the body's
+        velocity function (Chipmunk's ``cpBodyUpdatePosition`` then ``cpBodyUpdateVelocity``:
+        p += v h; v = v + (g + f / m) h with f the force at the new position and the old
+        velocity; tested bit for bit), without the Python callback and the wrapper calls that
+        cost ~4x the arithmetic."""
+        force = self.forces.force_N
+        px, py, vx, vy = self._pv
+        gx, gy = self._gravity_mm_s2
+        minv = self._m_inv
+        for _ in range(n_steps):
+            px = px + vx * h
+            py = py + vy * h
+            fx, fy = force(px, py, vx, vy)
+            vx = vx + (gx + fx * N_TO_PYMUNK * minv) * h
+            vy = vy + (gy + fy * N_TO_PYMUNK * minv) * h
+        self._pv = [px, py, vx, vy]
+
     def _step(self) -> None:
-        """One control substep of ``dt_s``: ``n_inner`` pymunk steps with the command held."""
+        """One control substep of ``dt_s``: ``n_inner`` integrator (or, with chains, pymunk)
+        steps with the command held."""
         if self.chains is not None:
             self.chains.hold(self.forces.l0_rate, self.forces.stretch_rate)
-        if self.n_inner == 1:
-            self.space.step(self.dt_s)
+            if self.n_inner == 1:
+                self.space.step(self.dt_s)
+            else:
+                for _ in range(self.n_inner):
+                    self.space.step(self._dt_inner)
+        elif self.n_inner == 1:
+            self._integrate(1, self.dt_s)
         else:
-            for _ in range(self.n_inner):
-                self.space.step(self._dt_inner)
+            self._integrate(self.n_inner, self._dt_inner)
         self.substeps += 1
         if self._creep_law is not None and self.substeps % CREEP_EVERY == 0:
             self._creep_step()
@@ -543,16 +626,18 @@ class DynamicSimulator:
         (slack cables). With heavy cables: :meth:`cdpm_env.sim.cable_chain.CableChains.rest_error_mm`."""
         if self.chains is not None:
             return self.chains.rest_error_mm(self.weight_N)
-        p = self.body.position
-        v = self.body.velocity
-        _, F, K = self.forces.static_state(p.x, p.y)
-        F = F + self.weight_N
-        ev = np.linalg.eigvalsh(0.5 * (K + K.T))
-        if not ev[0] > 0.0:
+        px, py, vx, vy = self._pv
+        Fx, Fy, a, b, d = self.forces.static_scalar(px, py)[:5]
+        Fx += self._weight[0]
+        Fy += self._weight[1]
+        det = a * d - b * b
+        ev_min = 0.5 * (a + d) - math.hypot(0.5 * (a - d), b)  # of the symmetric K
+        if not (ev_min > 0.0 and det > 0.0):
             return float("inf")
-        step = np.linalg.solve(K, F)
-        omega = math.sqrt(ev[0] * N_TO_PYMUNK / self.mass_kg)  # K in N/mm = 1e3 kg/s^2
-        return float(math.hypot(step[0], step[1]) + math.hypot(v.x, v.y) / omega)
+        sx = (d * Fx - b * Fy) / det  # K^-1 F
+        sy = (a * Fy - b * Fx) / det
+        omega = math.sqrt(ev_min * N_TO_PYMUNK / self.mass_kg)  # K in N/mm = 1e3 kg/s^2
+        return math.hypot(sx, sy) + math.hypot(vx, vy) / omega
 
     # -- running -------------------------------------------------------------------------------
     def _commands(self, commands_mm: Any) -> np.ndarray:
@@ -585,10 +670,9 @@ class DynamicSimulator:
             self._step()
 
     def _record(self, rows: dict, settled: bool, t_row: float, rest: float) -> None:
-        p = self.body.position
-        v = self.body.velocity
-        rows["position_mm"].append((p.x, p.y))
-        rows["velocity_mm_s"].append((v.x, v.y))
+        px, py, vx, vy = self._state()
+        rows["position_mm"].append((px, py))
+        rows["velocity_mm_s"].append((vx, vy))
         if self.chains is None:
             rows["tensions_N"].append(list(self.forces.tensions))
             rows["slack"].append(list(self.forces.slack))
@@ -637,6 +721,7 @@ class DynamicSimulator:
             k0 = self.substeps
             self._ramp_to(c[k].tolist(), nsub, ramp)
             self._record(rows, True, (self.substeps - k0) * self.dt_s, float("nan"))
+        self._sync_body()
         return self._result(rows, self.m)
 
     def settle(
@@ -676,6 +761,7 @@ class DynamicSimulator:
                 steps += n_sub
                 rest = self.rest_error_mm()
             self._record(rows, bool(rest <= tol_mm), (self.substeps - k0) * self.dt_s, rest)
+        self._sync_body()
         return self._result(rows, self.m)
 
 
