@@ -45,11 +45,19 @@ def test_effects_off_reproduce_the_saved_outputs_bit_for_bit(name, fidelity):
 
 
 def test_effects_off_dynamic_reproduces_the_saved_outputs_bit_for_bit():
+    """The step-by-step settle (``settle_tail="step"``) bit for bit; the default fast settle
+    (docs/dynamics.md, "Fast settling") within the rest tolerance of the same poses."""
     ref = np.load(DATA / "rig_reference.npz")
     rig = Rig("li2023_rigid", truth_seed=3, fidelity="dynamic")
+    rig._sim.settle_tail = "step"
     res = rig.execute(_commands(rig, 6))
     np.testing.assert_array_equal(res.position_mm, ref["li2023/dynamic/0/position"])
     np.testing.assert_array_equal(res.tensions_N, ref["li2023/dynamic/0/tensions"])
+    rig = Rig("li2023_rigid", truth_seed=3, fidelity="dynamic")
+    res = rig.execute(_commands(rig, 6))
+    d = np.hypot(*(res.position_mm - ref["li2023/dynamic/0/position"]).T)
+    assert d.max() < 2 * rig.settle_tol_mm
+    np.testing.assert_allclose(res.tensions_N, ref["li2023/dynamic/0/tensions"], atol=2e-3)
 
 
 # -- validation ------------------------------------------------------------------------------------

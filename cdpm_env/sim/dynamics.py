@@ -59,6 +59,22 @@ GRAVITY_MM_S2 = GRAVITY_M_S2 * 1000.0
 CREEP_EVERY = 10
 #: default cable damping if the truth carries none, N*s/mm (zeta ~ 0.5 on the li2023 rig)
 DEFAULT_DAMPING_N_S_PER_MM = 0.03
+#: :meth:`DynamicSimulator.settle` propagates the rest of a settle in closed form (the map of the
+#: integrator linearised at the equilibrium) once the body is this close to rest, mm
+TAIL_SWITCH_MM = 2.0
+#: :meth:`DynamicSimulator.settle` steps its ramps and the approach to rest with integrator
+#: steps of q substeps, q the largest divisor of CREEP_EVERY with omega_max q dt and the
+#: damping rate q dt sum(c u u^T) / m at most this (the rest position does not depend on the
+#: step; run keeps one step per substep)
+SETTLE_STEP_MAX = 0.6
+#: the linear tail is used only if no cable's tension falls below this fraction of its rest
+#: value (beyond twice the neglected second-order terms) and no slack cable comes within
+#: TAIL_SLACK_MARGIN_MM (beyond them) of taut along the way
+TAIL_TENSION_MARGIN = 0.001
+#: attempts of the linear tail per settle row (after a failed one, the loop steps through the
+#: substeps where the linearisation failed, then tries again)
+TAIL_TRIES = 3
+TAIL_SLACK_MARGIN_MM = 1e-6
 
 
 @dataclass(frozen=True)
@@ -181,8 +197,9 @@ class CableForces:
     # -- the forces ------------------------------------------------------------------------
     def force_N(self, px: float, py: float, vx: float, vy: float) -> tuple[float, float]:
         """Net cable force (N, x and y) on the body at position P and velocity v; sets
-        ``tensions``, ``spring`` and ``slack`` of this evaluation."""
-        lam, ux, uy, _ = self.geometry(px, py)
+        ``tensions``, ``spring`` and ``slack`` of this evaluation. The geometry of
+        :meth:`geometry` written inline (the same operations, so the same numbers): this runs
+        once per integrator step."""
         fx = -self.cb * vx
         fy = -self.cb * vy
         c = self.c
@@ -190,19 +207,48 @@ class CableForces:
         spring = self.spring
         slack = self.slack
         l0s = self.l0
+        rates = self.l0_rate
+        stretch_rate = self.stretch_rate
+        plain = self.plain
+        EA = self.EA
+        r = self.radius
         for i in range(self.m):
+            if r == 0.0:
+                dx = self.ax[i] - px
+                dy = self.ay[i] - py
+                lam = math.hypot(dx, dy)
+                ux = dx / lam
+                uy = dy / lam
+            else:
+                ex = px - self.cx[i]
+                ey = py - self.cy[i]
+                d = math.hypot(ex, ey)
+                if d <= r:
+                    raise ValueError("the end-effector is inside a pulley (distance to centre <= r)")
+                ex /= d
+                ey /= d
+                t = math.sqrt((d - r) * (d + r))
+                s = self.side[i]
+                cos_a = r / d
+                sin_a = s * t / d
+                qx = cos_a * ex - sin_a * ey
+                qy = cos_a * ey + sin_a * ex
+                dbeta = (math.atan2(qy, qx) - self.beta_home[i] + math.pi) % (2.0 * math.pi) - math.pi
+                lam = t - s * r * dbeta
+                ux = (r * qx - d * ex) / t
+                uy = (r * qy - d * ey) / t
             l0 = l0s[i]
-            stretch = lam[i] - l0
+            stretch = lam - l0
             if stretch > 0.0:
-                rate = -(ux[i] * vx + uy[i] * vy)  # d lambda / dt = -u . v
-                if self.stretch_rate:
-                    rate -= self.l0_rate[i]
-                k = self.EA[i] / l0 if self.plain else 1.0 / (l0 / self.EA[i] + self.compliance[i])
+                rate = -(ux * vx + uy * vy)  # d lambda / dt = -u . v
+                if stretch_rate:
+                    rate -= rates[i]
+                k = EA[i] / l0 if plain else 1.0 / (l0 / EA[i] + self.compliance[i])
                 Ts = k * stretch
                 T = Ts + c * rate
                 T = max(T, 0.0)
-                fx += T * ux[i]
-                fy += T * uy[i]
+                fx += T * ux
+                fy += T * uy
                 tens[i] = T
                 spring[i] = Ts
                 slack[i] = False
@@ -312,8 +358,16 @@ class DynamicSimulator:
         chain_segments: int = 8,
         chain_damping_per_s: float = 20.0,
         chain_omega_dt_max: float = 1.5,
+        settle_tail: str = "linear",
+        tail_switch_mm: float = TAIL_SWITCH_MM,
     ) -> None:
         self.truth = truth
+        if settle_tail not in ("linear", "step"):
+            raise ValueError(f"settle_tail must be 'linear' or 'step', got {settle_tail!r}")
+        #: :meth:`settle`'s rest tail: the exact linear propagation (:meth:`_linear_tail`) or
+        #: step by step to the end
+        self.settle_tail = settle_tail
+        self.tail_switch_mm = float(tail_switch_mm)
         anchors = np.asarray(truth.anchors_mm, dtype=np.float64)
         if anchors.ndim != 2 or anchors.shape[1] != 2:
             raise ValueError(f"truth.anchors_mm must be (m, 2), got {anchors.shape}")
@@ -392,6 +446,15 @@ class DynamicSimulator:
         self.omega_max_rad_s = float(math.sqrt(omega2))
         self.n_inner = max(1, math.ceil(self.omega_max_rad_s * self.dt_s / float(omega_dt_max)))
         self._dt_inner = self.dt_s / self.n_inner
+        # settling: the largest divisor q of CREEP_EVERY with omega_max q dt and the damping
+        # rate s c_max q dt (c_max the largest eigenvalue of sum c u u^T + c_b I) both
+        # <= SETTLE_STEP_MAX
+        cmax = float(np.linalg.eigvalsh(self.damping_N_s_per_mm * np.einsum("ij,ik->jk", u, u))[-1]
+                     + body_damping_N_s_per_mm)
+        rate_max = max(self.omega_max_rad_s, cmax * N_TO_PYMUNK / self.mass_kg)
+        #: integrator steps (in substeps) of :meth:`settle`'s ramps and approach to rest
+        self.settle_stride = max(q for q in range(1, CREEP_EVERY + 1) if CREEP_EVERY % q == 0
+                                 and (q == 1 or rate_max * q * self.dt_s <= SETTLE_STEP_MAX))
         #: heavy cables (``truth.cable_mass_kg_per_m`` > 0): chains of point masses
         #: (:mod:`cdpm_env.sim.cable_chain`), else None (straight massless cables, unchanged)
         self.chains = None
@@ -601,6 +664,40 @@ class DynamicSimulator:
             vy = vy + (gy + fy * N_TO_PYMUNK * minv) * h
         self._pv = [px, py, vx, vy]
 
+    def _stride(self, nramp: int, check_every: int) -> int:
+        """The integrator's step in substeps for :meth:`settle`'s ramp and approach:
+        :attr:`settle_stride` if the fast settle is on (straight cables, one integrator step
+        per substep, the substep count a multiple of it, which divides the ramp, the check
+        interval and CREEP_EVERY), else 1."""
+        q = self.settle_stride
+        if (q == 1 or self.settle_tail != "linear" or self.chains is not None
+                or self.n_inner != 1 or nramp % q or check_every % q or CREEP_EVERY % q
+                or self.substeps % q):
+            return 1
+        return q
+
+    def _advance(self, n: int, q: int = 1) -> None:
+        """``n`` control substeps with the command held: :meth:`_step` n times (straight
+        cables: the integrator in runs between the creep updates, the same numbers); with
+        ``q`` > 1 (settling, :attr:`settle_stride`) in integrator steps of q substeps (n and
+        the substep count multiples of q, q a divisor of CREEP_EVERY)."""
+        if self.chains is not None or self.n_inner != 1:
+            for _ in range(n):
+                self._step()
+            return
+        h = q * self.dt_s
+        if self._creep_law is None:
+            self._integrate(n // q, h)
+            self.substeps += n
+            return
+        while n > 0:
+            run = min(n, CREEP_EVERY - self.substeps % CREEP_EVERY)
+            self._integrate(run // q, h)
+            self.substeps += run
+            n -= run
+            if self.substeps % CREEP_EVERY == 0:
+                self._creep_step()
+
     def _step(self) -> None:
         """One control substep of ``dt_s``: ``n_inner`` integrator (or, with chains, pymunk)
         steps with the command held."""
@@ -618,6 +715,205 @@ class DynamicSimulator:
         self.substeps += 1
         if self._creep_law is not None and self.substeps % CREEP_EVERY == 0:
             self._creep_step()
+
+    def _equilibrium_scalar(self, x: float, y: float) -> tuple | None:
+        """Newton's method on the static force balance from (x, y) with the current free
+        lengths: the rest position and :meth:`CableForces.static_scalar` there, or None (no
+        stable equilibrium reached: singular stiffness, or 30 iterations)."""
+        f = self.forces
+        wx, wy = self._weight
+        for _ in range(30):
+            st = f.static_scalar(x, y)
+            Fx, Fy, a, b, d = st[:5]
+            Fx += wx
+            Fy += wy
+            det = a * d - b * b
+            if not (det > 0.0 and a > 0.0):
+                return None
+            sx = (d * Fx - b * Fy) / det
+            sy = (a * Fy - b * Fx) / det
+            x += sx
+            y += sy
+            if abs(sx) + abs(sy) <= 1e-10:
+                return x, y, f.static_scalar(x, y)
+        return None
+
+    def _ramp_free_lengths(self, target: list, nramp: int, q: int = 1):
+        """The free lengths and their rates at the ``nramp`` substeps of a ramp to ``target``
+        (as :meth:`_ramp_to` then :meth:`_apply_command` make them one by one), as lists of
+        rows, and the play shift after the ramp. Per cable a ramp is monotone, so the play
+        operator after substep n is the clip of the travel so far,
+        ``clip(delta_0 - (c_n - c_last), -b, b)``; the free lengths are without creep
+        (:meth:`_fused_ramp` adds it as it comes)."""
+        start = self._command
+        s = np.arange(q, nramp + 1, q)[:, None] / nramp
+        st = np.asarray(start)
+        C = st + (np.asarray(target) - st) * s
+        C[-1] = target
+        last = np.asarray(self._last)
+        b = np.asarray(self._b)
+        delta = np.clip(np.asarray(self._delta) - (C - last), -b, b)
+        if self._tr is None:
+            g = C
+        else:
+            scale, ref, ecc, phase, circ = (np.asarray(x) for x in self._tr)
+            sd = C - ref
+            g = C + scale * sd
+            if np.any(ecc != 0.0):
+                g = g + ecc * (np.sin(2.0 * np.pi * sd / circ + phase) - np.sin(phase))
+        l0 = g + np.asarray(self._dl) + delta
+        if self._creep_law is not None:
+            prev = np.vstack([np.asarray(self.forces.l0)[None, :] - np.asarray(self._creep),
+                              l0[:-1]])
+        else:
+            prev = np.vstack([np.asarray(self.forces.l0)[None, :], l0[:-1]])
+        rate = (l0 - prev) * (1.0 / (q * self.dt_s))
+        return l0.tolist(), rate.tolist(), delta[-1].tolist()
+
+    def _fused_ramp(self, target: list, nramp: int, q: int = 1) -> None:
+        """:meth:`_ramp_to` with ``ramp=True`` (straight cables, one integrator step per
+        substep): the same substeps, with the free lengths of :meth:`_ramp_free_lengths`
+        computed for the whole ramp at once instead of per substep (the creep gained during
+        the ramp is added to them as it comes)."""
+        l0_rows, rate_rows, delta_end = self._ramp_free_lengths(target, nramp, q)
+        f = self.forces
+        creep = self._creep_law is not None
+        h = q * self.dt_s
+        for j in range(nramp // q):
+            if creep:
+                row = l0_rows[j]
+                x = self._creep
+                f.l0 = [row[i] + x[i] for i in range(self.m)]
+            else:
+                f.l0 = l0_rows[j]
+            f.l0_rate = rate_rows[j]
+            self._integrate(1, h)
+            self.substeps += q
+            if creep and self.substeps % CREEP_EVERY == 0:
+                self._creep_step()
+        self._delta = delta_end
+        self._last = list(target)
+        self._command = list(target)
+
+    def _linear_tail(self, steps0: int, tol_mm: float, max_steps: int,
+                     check_every: int) -> int | None:
+        """The rest of a settle's hold in closed form, from ``steps0`` substeps into the row:
+        the control substeps it took (the body's state and the creep then as after stepping
+        them), or None where the linearisation does not hold (nothing changed).
+
+        About the rest position x* of the held free lengths the integrator's step is linear in
+        z = (P - x*, v): ``z_n = A z_(n-1)``, ``A = [[I, h I], [-h s K, I - h s C -
+        h^2 s K]]`` (s = 1e3 / m; K the tangent stiffness of :meth:`CableForces.static_state`;
+        C = sum c u u^T + c_b I over the taut cables: the rows are p_n = p_(n-1) + h v_(n-1)
+        and v_n = v_(n-1) + h s F(p_n, v_(n-1))), so ``z_n = V diag(lambda^n) V^-1 z_0`` for
+        every substep at once (A's eigen-decomposition). The rest criterion of
+        :meth:`rest_error_mm`, linearised (|P - x*| + |v| / omega_min), is evaluated at the
+        step-by-step loop's check substeps. Valid (else None) only if no taut cable's
+        tension (spring and damping) falls below TAIL_TENSION_MARGIN of its rest tension plus
+        twice the neglected second-order term k |P - x*|^2 / (2 lambda), and no slack cable
+        comes within TAIL_SLACK_MARGIN_MM of taut, at any substep. Creep advances with the rest
+        tensions (its exact update every CREEP_EVERY substeps; the tail's tension oscillation
+        changes it by < 1e-6 mm) and the end pose moves with the rest position that it shifts.
+        The caller checks the nonlinear rest criterion at the end."""
+        f = self.forces
+        self._tail_retry_after = None
+        if self.chains is not None or any(r != 0.0 for r in f.l0_rate):
+            return None
+        px, py, vx, vy = self._pv
+        eq = self._equilibrium_scalar(px, py)
+        if eq is None:
+            return None
+        xe, ye, (_, _, a, b, d, T, k, ux, uy, stretch) = eq
+        c = f.c
+        cxx = cxy = cyy = 0.0
+        for i in range(self.m):
+            if k[i] > 0.0:
+                cxx += c * ux[i] * ux[i]
+                cxy += c * ux[i] * uy[i]
+                cyy += c * uy[i] * uy[i]
+        cxx += f.cb
+        cyy += f.cb
+        h = self._dt_inner
+        sc = N_TO_PYMUNK / self.mass_kg
+        hs, h2s = h * sc, h * h * sc
+        A = np.array([
+            [1.0, 0.0, h, 0.0],
+            [0.0, 1.0, 0.0, h],
+            [-hs * a, -hs * b, 1.0 - hs * cxx - h2s * a, -hs * cxy - h2s * b],
+            [-hs * b, -hs * d, -hs * cxy - h2s * b, 1.0 - hs * cyy - h2s * d],
+        ])
+        if self.n_inner > 1:
+            A = np.linalg.matrix_power(A, self.n_inner)
+        lam, V = np.linalg.eig(A)
+        try:
+            Vi = np.linalg.inv(V)
+        except np.linalg.LinAlgError:
+            return None
+        mags = np.abs(lam)
+        if not (mags.max() < 1.0 and np.abs(Vi).max() * np.abs(V).max() < 1e8):
+            return None
+        y0 = Vi @ np.array([px - xe, py - ye, vx, vy])
+        # the check substeps: every check_every after steps0, capped at max_steps
+        offs = np.minimum(steps0 + np.arange(1, -(-(max_steps - steps0) // check_every) + 1)
+                          * check_every, max_steps) - steps0
+        nmax = int(offs[-1])
+        pw = np.cumprod(np.broadcast_to(lam, (nmax, 4)), axis=0)  # lambda^n, n = 1..nmax
+        zc = ((pw[offs - 1] * y0) @ V.T).real
+        ev_min = 0.5 * (a + d) - math.hypot(0.5 * (a - d), b)
+        rest = np.hypot(zc[:, 0], zc[:, 1]) + np.hypot(zc[:, 2], zc[:, 3]) / math.sqrt(
+            ev_min * sc)
+        hit = np.flatnonzero(rest <= tol_mm)
+        if hit.size == 0:
+            return None
+        n = int(offs[hit[0]])
+        z = (np.vstack([y0[None, :], pw[:n] * y0]) @ V.T).real  # substeps 0..n
+        # validity at every control substep 1..n (force at P_n with v_(n-1))
+        T = np.asarray(T)
+        k = np.asarray(k)
+        stretch = np.asarray(stretch)
+        u = np.array([ux, uy])  # (2, m)
+        ud = z[1:, :2] @ u
+        taut = k > 0.0
+        d2 = (z[1:, 0] ** 2 + z[1:, 1] ** 2)[:, None]  # |P - x*|^2
+        inv_lam = 1.0 / (stretch + np.asarray(f.l0))  # 1 / lambda at x*
+        if taut.any():
+            total = (T - k * ud - c * (z[:-1, 2:] @ u))[:, taut]
+            # what the linearisation neglects, twice: k |dP|^2 / (2 lambda) of the spring and
+            # c |v| |dP| / lambda of the damper's turning direction
+            speed = np.hypot(z[:-1, 2], z[:-1, 3])[:, None]
+            bound = (k * d2 + 2.0 * c * speed * np.sqrt(d2)) * inv_lam
+            bad = np.any(total < bound[:, taut] + TAIL_TENSION_MARGIN * T[taut], axis=1)
+        else:
+            bad = np.zeros(n, dtype=bool)
+        if not taut.all():
+            sl = ~taut
+            bad |= np.any((stretch - ud + d2 * inv_lam)[:, sl] > -TAIL_SLACK_MARGIN_MM, axis=1)
+        if bad.any():
+            #: the substeps after which the linearisation held in this attempt: step so far
+            #: before the next (the motion that violates it, e.g. a damper that would push,
+            #: happens first)
+            self._tail_retry_after = int(np.flatnonzero(bad)[-1]) + 1
+            return None
+        s0 = self.substeps
+        self.substeps = s0 + n
+        updates = self.substeps // CREEP_EVERY - s0 // CREEP_EVERY
+        if self._creep_law is not None and updates:
+            decay = self._creep_decay ** updates
+            phi = self._creep_ratio
+            for i in range(self.m):
+                base = f.l0[i] - self._creep[i]
+                xs = phi * float(T[i]) * base / self.EA_N[i]
+                x = xs + (self._creep[i] - xs) * decay
+                f.l0[i] = base + x
+                self._creep[i] = x
+            eq2 = self._equilibrium_scalar(xe, ye)
+            if eq2 is not None:  # the rest position moved with the creep
+                xe, ye = eq2[0], eq2[1]
+        zn = z[-1]
+        self._pv = [xe + float(zn[0]), ye + float(zn[1]), float(zn[2]), float(zn[3])]
+        # the tensions and slack flags of the last substep (its force saw the previous velocity)
+        f.force_N(self._pv[0], self._pv[1], float(z[-2, 2]), float(z[-2, 3]))
+        return n
 
     def rest_error_mm(self) -> float:
         """Estimated distance (mm) of the body from its rest position with the current free
@@ -655,8 +951,7 @@ class DynamicSimulator:
         start = self._command if self._command is not None else target
         if not ramp or start == target:
             self._apply_command(list(target), continuous=False)
-            for _ in range(nsub):
-                self._step()
+            self._advance(nsub)
             return
         m = self.m
         dc = [target[i] - start[i] for i in range(m)]
@@ -748,16 +1043,38 @@ class DynamicSimulator:
         for k in range(c.shape[0]):
             k0 = self.substeps
             target = c[k].tolist()
+            fast = self.settle_tail == "linear" and self.chains is None and self.n_inner == 1
+            q = self._stride(nramp, check_every) if fast else 1
             if nramp:
-                self._ramp_to(target, nramp, True)
+                if fast and self._command is not None and self._command != target:
+                    self._fused_ramp(target, nramp, q)
+                else:
+                    self._ramp_to(target, nramp, True)
             # hold: the command no longer moves (l0_rate = 0 from here on)
             self._apply_command(target, continuous=False)
             steps = nramp
             rest = self.rest_error_mm()
+            tries = TAIL_TRIES if fast else 0
+            next_try = steps
             while rest > tol_mm and steps < max_steps:
+                if tries and rest <= self.tail_switch_mm and steps >= next_try:
+                    tries -= 1
+                    n_tail = self._linear_tail(steps, tol_mm, max_steps, check_every)
+                    if n_tail is not None:
+                        steps += n_tail
+                        tries = 0
+                        rest = self.rest_error_mm()
+                        continue
+                    if self._tail_retry_after is None:
+                        tries = 0
+                    else:
+                        next_try = steps + self._tail_retry_after
                 n_sub = min(check_every, max_steps - steps)
-                for _ in range(n_sub):
-                    self._step()
+                if fast:
+                    self._advance(n_sub, q if n_sub % q == 0 else 1)
+                else:
+                    for _ in range(n_sub):
+                        self._step()
                 steps += n_sub
                 rest = self.rest_error_mm()
             self._record(rows, bool(rest <= tol_mm), (self.substeps - k0) * self.dt_s, rest)
