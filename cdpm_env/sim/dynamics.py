@@ -48,6 +48,11 @@ from typing import Any
 import numpy as np
 import pymunk
 
+try:  # Chipmunk's step without pymunk's Python wrapper (the same C call), for chains
+    from pymunk._chipmunk_cffi import lib as _chipmunk
+except ImportError:  # pragma: no cover - another pymunk layout: the wrapper
+    _chipmunk = None
+
 from cdpm_env import validation
 from cdpm_env.model.mechanism import GRAVITY_M_S2, weight_of
 
@@ -706,8 +711,18 @@ class DynamicSimulator:
             if self.n_inner == 1:
                 self.space.step(self.dt_s)
             else:
-                for _ in range(self.n_inner):
-                    self.space.step(self._dt_inner)
+                # the first step through pymunk (its checks and bookkeeping), the others
+                # straight into Chipmunk's cpSpaceStep, which is what pymunk calls (nothing is
+                # added or removed and no callbacks are registered in between)
+                h = self._dt_inner
+                self.space.step(h)
+                if _chipmunk is None:
+                    for _ in range(self.n_inner - 1):
+                        self.space.step(h)
+                else:
+                    step, cp_space = _chipmunk.cpSpaceStep, self.space._space
+                    for _ in range(self.n_inner - 1):
+                        step(cp_space, h)
         elif self.n_inner == 1:
             self._integrate(1, self.dt_s)
         else:
