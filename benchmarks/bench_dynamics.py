@@ -6,12 +6,15 @@ The circle of Section 3.2.2 (x = 200 sin(0.8 pi t), y = 200 cos(0.8 pi t), t in 
 0.05 s: 51 samples, ramped linearly between samples, 1 ms substeps) on a li2023-like truth with
 friction, run ``--repeats`` times; reports the best and median wall time, the real-time factor
 (simulated seconds per wall second), substeps per second, and the settling time after a 50 mm step
-and after each of 10 random static points (tolerance 1e-3 mm).
+and after each of 10 random static points (tolerance 1e-3 mm); then 40 rows as the env makes them
+(ramped over 0.05 s, held to rest at 1e-4 mm), by the fast settle (``settle_tail="linear"``,
+the default) and step by step (``"step"``), with the CPU per row and the pose difference.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from types import SimpleNamespace
@@ -78,8 +81,9 @@ def bench_circle(repeats: int, radius_mm: float = 0.0, effects: bool = False) ->
     }
 
 
-def bench_settle() -> dict:
-    sim = DynamicSimulator(truth(), li2023().mass_kg)
+def bench_settle(settle_tail: str = "linear", effects: bool = False) -> dict:
+    sim = DynamicSimulator(effects_truth() if effects else truth(), li2023().mass_kg,
+                           settle_tail=settle_tail)
     c0 = commands(np.array([[0.0, 0.0], [50.0, 0.0]]))
     sim.reset(command_mm=c0[0])
     sim.settle(c0[:1], tol_mm=1e-6)
@@ -89,12 +93,28 @@ def bench_settle() -> dict:
     t0 = time.perf_counter()
     pts = sim.settle(commands(P), tol_mm=1e-3, max_s=3.0)
     wall = time.perf_counter() - t0
+    # the env's rows: a command ramped over 0.05 s, then held until at rest to 1e-4 mm, from
+    # the home pose at rest (to 1e-4 mm: with creep, whose updates every 10 ms move the rest
+    # position by ~1e-5 mm, the step-by-step loop cannot reach 1e-6 mm)
+    sim = DynamicSimulator(effects_truth() if effects else truth(), li2023().mass_kg,
+                           settle_tail=settle_tail)
+    sim.reset(command_mm=c0[0])
+    sim.settle(c0[:1], tol_mm=1e-4)
+    Q = np.column_stack([rng.uniform(-250, 250, 40), rng.uniform(-250, 250, 40)])
+    cq = commands(Q) + rng.uniform(-8.0, 8.0, (40, 4))
+    t0 = time.perf_counter()
+    c1 = time.process_time()
+    rows = sim.settle(cq, tol_mm=1e-4, ramp_s=0.05)
     return {
         "step_50mm_settle_s": float(step.settle_time_s[0]),
         "random_points_settle_s_median": float(np.median(pts.settle_time_s)),
         "random_points_settle_s_max": float(np.max(pts.settle_time_s)),
         "random_points_all_settled": bool(pts.settled.all()),
         "random_points_wall_s_per_point": wall / 10,
+        "ramped_rows_wall_s_per_row": (time.perf_counter() - t0) / 40,
+        "ramped_rows_cpu_s_per_row": (time.process_time() - c1) / 40,
+        "ramped_rows_settle_s_mean": float(np.mean(rows.settle_time_s)),
+        "ramped_rows_position_mm": rows.position_mm,
     }
 
 
@@ -111,13 +131,27 @@ def main(argv=None) -> None:
             f"time (best {out['x_real_time_best']:.0f}x), {out['substeps_per_s'] / 1e3:.0f} k "
             f"substeps/s; max tracking error {out['circle_error_max_mm']:.2f} mm"
         )
-    s = bench_settle()
-    print(
-        f"settling to 1e-3 mm: 50 mm step {s['step_50mm_settle_s']:.3f} s; 10 random points median "
-        f"{s['random_points_settle_s_median']:.3f} s, max {s['random_points_settle_s_max']:.3f} s "
-        f"(all settled: {s['random_points_all_settled']}), "
-        f"{s['random_points_wall_s_per_point'] * 1e3:.1f} ms wall per point"
-    )
+    out = {}
+    for eff in (False, True):
+        for tail in ("linear", "step"):
+            s = out[eff, tail] = bench_settle(tail, eff)
+            label = "li2023 every effect on" if eff else "li2023-like"
+            print(
+                f"settle ({label}, settle_tail={tail!r}) to 1e-3 mm: 50 mm step "
+                f"{s['step_50mm_settle_s']:.3f} s; 10 random points median "
+                f"{s['random_points_settle_s_median']:.3f} s, max "
+                f"{s['random_points_settle_s_max']:.3f} s (all settled: "
+                f"{s['random_points_all_settled']}), {s['random_points_wall_s_per_point'] * 1e3:.1f}"
+                f" ms wall per point; 40 ramped rows to 1e-4 mm: "
+                f"{s['ramped_rows_wall_s_per_row'] * 1e3:.2f} ms wall "
+                f"({s['ramped_rows_cpu_s_per_row'] * 1e3:.2f} ms CPU) per row, mean settle "
+                f"{s['ramped_rows_settle_s_mean']:.3f} s"
+            )
+        a, b = out[eff, "linear"], out[eff, "step"]
+        d = np.hypot(*(a["ramped_rows_position_mm"] - b["ramped_rows_position_mm"]).T)
+        print(f"  fast / step-by-step: {b['ramped_rows_cpu_s_per_row'] / a['ramped_rows_cpu_s_per_row']:.1f}x "
+              f"less CPU per row; poses differ by <= {d.max():.1e} mm")
+    print(f"load average {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

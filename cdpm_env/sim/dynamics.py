@@ -79,6 +79,8 @@ TAIL_TENSION_MARGIN = 0.001
 #: attempts of the linear tail per settle row (after a failed one, the loop steps through the
 #: substeps where the linearisation failed, then tries again)
 TAIL_TRIES = 3
+#: substeps the closed-form tail evaluates first (all of them if the body is not at rest there)
+TAIL_WINDOW = 400
 TAIL_SLACK_MARGIN_MM = 1e-6
 
 
@@ -871,16 +873,23 @@ class DynamicSimulator:
         # the check substeps: every check_every after steps0, capped at max_steps
         offs = np.minimum(steps0 + np.arange(1, -(-(max_steps - steps0) // check_every) + 1)
                           * check_every, max_steps) - steps0
-        nmax = int(offs[-1])
-        pw = np.cumprod(np.broadcast_to(lam, (nmax, 4)), axis=0)  # lambda^n, n = 1..nmax
-        zc = ((pw[offs - 1] * y0) @ V.T).real
         ev_min = 0.5 * (a + d) - math.hypot(0.5 * (a - d), b)
-        rest = np.hypot(zc[:, 0], zc[:, 1]) + np.hypot(zc[:, 2], zc[:, 3]) / math.sqrt(
-            ev_min * sc)
-        hit = np.flatnonzero(rest <= tol_mm)
-        if hit.size == 0:
+        inv_omega = 1.0 / math.sqrt(ev_min * sc)
+        n = None
+        for window in (TAIL_WINDOW, int(offs[-1])):  # most rows come to rest within the first
+            nmax = min(window, int(offs[-1]))
+            pw = np.cumprod(np.broadcast_to(lam, (nmax, 4)), axis=0)  # lambda^n, n = 1..nmax
+            o = offs[offs <= nmax]
+            zc = ((pw[o - 1] * y0) @ V.T).real
+            rest = np.hypot(zc[:, 0], zc[:, 1]) + np.hypot(zc[:, 2], zc[:, 3]) * inv_omega
+            hit = np.flatnonzero(rest <= tol_mm)
+            if hit.size:
+                n = int(o[hit[0]])
+                break
+            if nmax == int(offs[-1]):
+                break
+        if n is None:
             return None
-        n = int(offs[hit[0]])
         z = (np.vstack([y0[None, :], pw[:n] * y0]) @ V.T).real  # substeps 0..n
         # validity at every control substep 1..n (force at P_n with v_(n-1))
         T = np.asarray(T)
