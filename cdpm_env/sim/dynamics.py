@@ -733,13 +733,15 @@ class DynamicSimulator:
         if self._creep_law is not None and self.substeps % CREEP_EVERY == 0:
             self._creep_step()
 
-    def _equilibrium_scalar(self, x: float, y: float) -> tuple | None:
+    def _equilibrium_scalar(self, x: float, y: float, iterations: int = 30) -> tuple | None:
         """Newton's method on the static force balance from (x, y) with the current free
-        lengths: the rest position and :meth:`CableForces.static_scalar` there, or None (no
-        stable equilibrium reached: singular stiffness, or 30 iterations)."""
+        lengths: the rest position and :meth:`CableForces.static_scalar` at the last iterate
+        (within 1e-9 mm of it: the tangent and tensions there differ from those at the rest
+        position by < 1e-11 relative), or None (no stable equilibrium reached: singular
+        stiffness, or ``iterations`` without converging)."""
         f = self.forces
         wx, wy = self._weight
-        for _ in range(30):
+        for _ in range(iterations):
             st = f.static_scalar(x, y)
             Fx, Fy, a, b, d = st[:5]
             Fx += wx
@@ -751,8 +753,8 @@ class DynamicSimulator:
             sy = (a * Fy - b * Fx) / det
             x += sx
             y += sy
-            if abs(sx) + abs(sy) <= 1e-10:
-                return x, y, f.static_scalar(x, y)
+            if abs(sx) + abs(sy) <= 1e-9:
+                return x, y, st
         return None
 
     def _ramp_free_lengths(self, target: list, nramp: int, q: int = 1):
@@ -930,9 +932,14 @@ class DynamicSimulator:
                 x = xs + (self._creep[i] - xs) * decay
                 f.l0[i] = base + x
                 self._creep[i] = x
-            eq2 = self._equilibrium_scalar(xe, ye)
-            if eq2 is not None:  # the rest position moved with the creep
-                xe, ye = eq2[0], eq2[1]
+            # the rest position moved with the creep (by ~1e-5 mm): one Newton step
+            Fx, Fy, a2, b2, d2_ = f.static_scalar(xe, ye)[:5]
+            Fx += self._weight[0]
+            Fy += self._weight[1]
+            det = a2 * d2_ - b2 * b2
+            if det > 0.0:
+                xe += (d2_ * Fx - b2 * Fy) / det
+                ye += (a2 * Fy - b2 * Fx) / det
         zn = z[-1]
         self._pv = [xe + float(zn[0]), ye + float(zn[1]), float(zn[2]), float(zn[3])]
         # the tensions and slack flags of the last substep (its force saw the previous velocity)
