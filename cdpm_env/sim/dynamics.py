@@ -692,6 +692,8 @@ class DynamicSimulator:
             for _ in range(n):
                 self._step()
             return
+        if q > 1 and (n % q or self.substeps % q or CREEP_EVERY % q):
+            q = 1
         h = q * self.dt_s
         if self._creep_law is None:
             self._integrate(n // q, h)
