@@ -894,34 +894,48 @@ class DynamicSimulator:
                 break
         if n is None:
             return None
-        z = (np.vstack([y0[None, :], pw[:n] * y0]) @ V.T).real  # substeps 0..n
-        # validity at every control substep 1..n (force at P_n with v_(n-1))
         T = np.asarray(T)
         k = np.asarray(k)
         stretch = np.asarray(stretch)
-        u = np.array([ux, uy])  # (2, m)
-        ud = z[1:, :2] @ u
         taut = k > 0.0
-        d2 = (z[1:, 0] ** 2 + z[1:, 1] ** 2)[:, None]  # |P - x*|^2
         inv_lam = 1.0 / (stretch + np.asarray(f.l0))  # 1 / lambda at x*
-        if taut.any():
-            total = (T - k * ud - c * (z[:-1, 2:] @ u))[:, taut]
-            # what the linearisation neglects, twice: k |dP|^2 / (2 lambda) of the spring and
-            # c |v| |dP| / lambda of the damper's turning direction
-            speed = np.hypot(z[:-1, 2], z[:-1, 3])[:, None]
-            bound = (k * d2 + 2.0 * c * speed * np.sqrt(d2)) * inv_lam
-            bad = np.any(total < bound[:, taut] + TAIL_TENSION_MARGIN * T[taut], axis=1)
+        # validity at every control substep 1..n (force at P_n with v_(n-1)): first a bound
+        # over all substeps, |P_n - x*| <= sum_j |V_pj| |y_j| (|lambda_j| < 1), the same for v
+        amp = np.abs(y0)
+        p_max = float(np.hypot(np.abs(V[0]), np.abs(V[1])) @ amp)
+        v_max = float(np.hypot(np.abs(V[2]), np.abs(V[3])) @ amp)
+        drop = (k * p_max + c * v_max + (k * p_max + 2.0 * c * v_max) * p_max * inv_lam)
+        safe = (np.all((T - drop - TAIL_TENSION_MARGIN * T)[taut] >= 0.0)
+                and np.all((stretch + p_max + p_max * p_max * inv_lam)[~taut]
+                           <= -TAIL_SLACK_MARGIN_MM))
+        if safe:
+            z = ((np.vstack([pw[n - 2] if n >= 2 else np.ones(4), pw[n - 1]]) * y0) @ V.T).real
+            if n == 1:
+                z[0] = np.array([px - xe, py - ye, vx, vy])
         else:
-            bad = np.zeros(n, dtype=bool)
-        if not taut.all():
-            sl = ~taut
-            bad |= np.any((stretch - ud + d2 * inv_lam)[:, sl] > -TAIL_SLACK_MARGIN_MM, axis=1)
-        if bad.any():
-            #: the substeps after which the linearisation held in this attempt: step so far
-            #: before the next (the motion that violates it, e.g. a damper that would push,
-            #: happens first)
-            self._tail_retry_after = int(np.flatnonzero(bad)[-1]) + 1
-            return None
+            z = (np.vstack([y0[None, :], pw[:n] * y0]) @ V.T).real  # substeps 0..n
+            u = np.array([ux, uy])  # (2, m)
+            ud = z[1:, :2] @ u
+            d2 = (z[1:, 0] ** 2 + z[1:, 1] ** 2)[:, None]  # |P - x*|^2
+            if taut.any():
+                total = (T - k * ud - c * (z[:-1, 2:] @ u))[:, taut]
+                # what the linearisation neglects, twice: k |dP|^2 / (2 lambda) of the spring
+                # and c |v| |dP| / lambda of the damper's turning direction
+                speed = np.hypot(z[:-1, 2], z[:-1, 3])[:, None]
+                bound = (k * d2 + 2.0 * c * speed * np.sqrt(d2)) * inv_lam
+                bad = np.any(total < bound[:, taut] + TAIL_TENSION_MARGIN * T[taut], axis=1)
+            else:
+                bad = np.zeros(n, dtype=bool)
+            if not taut.all():
+                sl = ~taut
+                bad |= np.any((stretch - ud + d2 * inv_lam)[:, sl] > -TAIL_SLACK_MARGIN_MM,
+                              axis=1)
+            if bad.any():
+                #: the substeps after which the linearisation held in this attempt: step so
+                #: far before the next (the motion that violates it, e.g. a damper that would
+                #: push, happens first)
+                self._tail_retry_after = int(np.flatnonzero(bad)[-1]) + 1
+                return None
         s0 = self.substeps
         self.substeps = s0 + n
         updates = self.substeps // CREEP_EVERY - s0 // CREEP_EVERY
