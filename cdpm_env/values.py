@@ -28,6 +28,10 @@ from typing import Any
 import numpy as np
 
 
+#: standard gravity (the world frame's -y), m/s^2
+GRAVITY_M_S2 = 9.81
+
+
 def plain(value: Any) -> Any:
     """``value`` as a plain Python scalar for messages (numpy scalars lose their ``np.`` repr)."""
     if isinstance(value, np.generic):

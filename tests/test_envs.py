@@ -496,11 +496,16 @@ def test_a_fault_is_penalised_so_that_faulting_never_pays_dynamic():
 def test_a_fault_ends_the_episode_and_step_raises_until_reset():
     """Issue #11, item 3: with max_correction_mm=2000 and action +1, step 0 left the frame, then
     the env accepted 49 more steps, each counted as a measurement."""
-    env = CompensationEnv(rig_seed=0, max_correction_mm=2000.0)
+    # Issue #16: the fault is the wrench-feasible workspace's. 2 m longer cables drop the
+    # end-effector 1.1 m below the frame, hanging on the top cables: feasible with the default
+    # tensions [0, inf) N, not with T_min = 2 N (the cables could not all be kept taut there)
+    taut = load_scenario("li2023").with_changes(mechanism={"tension_min_N": 2.0})
+    env = CompensationEnv(scenario=taut, rig_seed=0, max_correction_mm=2000.0)
     env.reset(seed=0)
     _, r, terminated, truncated, info = env.step(np.ones(4, dtype=np.float32))
     assert terminated and not truncated and not info["ok"]
-    assert info["fault"].startswith("target 1: the end-effector is outside the frame at")
+    assert info["fault"].startswith("target 1: the end-effector is outside the wrench-feasible "
+                                    "workspace at")
     assert r == -DIAGONAL_MM * 50
     for _ in range(2):
         with pytest.raises(RuntimeError, match="episode is over"):

@@ -150,14 +150,37 @@ def test_per_point_anchors_equal_shared_anchors():
     np.testing.assert_allclose(forward_kinematics(a3, lengths), P, rtol=0, atol=1e-9)
 
 
-def test_fk_outside_the_hull_raises_and_flags():
+def test_fk_outside_the_hull_flags_and_does_not_raise():
+    """Issue #16: outside the exits' hull is no error (a suspended rig works there); the flag
+    says where the pose is, and only a row that did not converge raises."""
     outside = np.array([[0.0, 0.0], [1200.0, 0.0]])
     lengths = inverse_kinematics(ANCHORS, outside)
     res = solve_forward_kinematics(ANCHORS, lengths)
     assert res.inside.tolist() == [True, False]
     np.testing.assert_allclose(res.position_mm[1], [1200.0, 0.0], atol=1e-6)
-    with pytest.raises(ForwardKinematicsError, match="row 2"):
-        forward_kinematics(ANCHORS, lengths)
+    np.testing.assert_allclose(forward_kinematics(ANCHORS, lengths), outside, atol=1e-6)
+    flagged = forward_kinematics(ANCHORS, lengths, flags=True)
+    assert flagged.inside.tolist() == [True, False] and flagged.converged.all()
+
+
+def test_fk_random_rigs_of_two_to_eight_cables_recover_every_pose():
+    """On main 22 of 64 points on random 3- to 8-cable rigs were refused (outside the hull, 0 mm
+    residual). Now every consistent pose, inside the hull or not, is recovered to 1e-6 mm, and
+    the two-cable rig returns the intersection below its exits (the hanging one)."""
+    rng = np.random.default_rng(16)
+    refused = 0
+    for trial in range(64):
+        m = int(rng.integers(2, 9))
+        a = rng.uniform(-1000.0, 1000.0, (m, 2))
+        if m == 2:
+            a = np.array([[-rng.uniform(200, 1000), 800.0], [rng.uniform(200, 1000), 800.0]])
+            P = np.array([[rng.uniform(-500, 500), rng.uniform(-900, 500)]])
+        else:
+            P = rng.uniform(-1500.0, 1500.0, (1, 2))
+        res = forward_kinematics(a, inverse_kinematics(a, P), flags=True)
+        refused += int(not res.converged[0])
+        np.testing.assert_allclose(res.position_mm, P, atol=1e-6, err_msg=f"trial {trial}, m={m}")
+    assert refused == 0
 
 
 def test_fk_rejects_bad_lengths():

@@ -24,9 +24,9 @@ def make(**changes):
     [
         ("anchors_mm", [[-750.0, 1050.0], [np.nan, 1050.0], [750.0, -1050.0], [-750.0, -1050.0]]),
         ("anchors_mm", [[-750.0, np.inf], [750.0, 1050.0], [750.0, -1050.0]]),
-        ("anchors_mm", [[0.0, 0.0], [1.0, 0.0]]),  # m < 3
+        ("anchors_mm", [[0.0, 0.0]]),  # m < 2
         ("anchors_mm", [[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [0.0, 10.0]]),  # duplicate
-        ("anchors_mm", [[0.0, 0.0], [10.0, 10.0], [20.0, 20.0], [-5.0, -5.0]]),  # collinear
+        ("anchors_mm", [[0.0, 0.0], [0.0, 10.0], [0.0, 20.0], [0.0, -5.0]]),  # one vertical line
         ("anchors_mm", np.zeros((4, 3))),  # wrong shape
         ("anchors_mm", np.zeros(8)),  # wrong shape
         ("anchors_mm", "abc"),

@@ -161,8 +161,11 @@ def test_capacity_margin_is_the_distance_to_the_boundary_for_one_generator_pair(
 
 
 def test_bad_limits_are_refused():
+    # no upper limit is the cone test (every cable inf); a mix of inf and finite limits is refused
     with pytest.raises(ValueError, match="T_max_N must be finite"):
-        wrench_feasible(ANCHORS, [[0.0, 0.0]], 0.3, 0.0, np.inf)
+        wrench_feasible(ANCHORS, [[0.0, 0.0]], 0.3, 0.0, [np.inf, 10.0, 10.0, 10.0])
+    with pytest.raises(ValueError, match="T_min_N must be finite"):
+        wrench_feasible(ANCHORS, [[0.0, 0.0]], 0.3, np.nan, np.inf)
     with pytest.raises(ValueError, match="T_max_N must be >= T_min_N"):
         wrench_feasible(ANCHORS, [[0.0, 0.0]], 0.3, 10.0, 5.0)
 

@@ -7,7 +7,7 @@ import pytest
 
 from cdpm_env.model.kinematics import inverse_kinematics
 from cdpm_env.sim.rig import Rig, RigFault, RigResult
-from cdpm_env.sim.scenario import load_scenario
+from cdpm_env.sim.scenario import load_scenario, simulation
 from cdpm_env.task.targets import line_p2p3, static_points
 
 LI = load_scenario("li2023_rigid")  # the contract law l0 = c + dl + delta without effects
@@ -149,14 +149,31 @@ def test_bad_commands_raise_naming_shape_or_row():
 
 
 def test_unreachable_commands_are_reported_then_raised_on_request():
-    rig = Rig("li2023", truth_seed=0)
+    """Issue #16: the fault test is the wrench-feasible workspace. With every cable twice too
+    long the end-effector drops below the frame and hangs on the two top cables (the bottom ones
+    slack): with the default limits [0, inf) N that pose is feasible (the force balance of the
+    two top cables, checked here by hand); with T_min = 2 N it is not (four upward pulls of at
+    least 2 N, vertical components >= 0.44 and 0.96 there, exceed the 2.94 N weight), a fault."""
+    rig = Rig("li2023_rigid", truth_seed=0)  # fixed exit points (no pulley wrap): a hand balance
     c = nominal(rig, np.array([[0.0, 0.0], [0.0, 0.0], [100.0, 0.0]]))
     c[1] *= 2.0  # every cable much too long: the end-effector drops out of the frame
     res = rig.execute(c)
+    np.testing.assert_array_equal(res.ok, [True, True, True])
+    P, T = res.position_mm[1], res.tensions_N[1]
+    assert P[1] < -1050.0 and res.slack[1].tolist() == [False, False, True, True]
+    with simulation():
+        a, mass = rig.truth.anchors_mm, rig.truth.mass_kg
+    u = (a[:2] - P) / np.linalg.norm(a[:2] - P, axis=1)[:, None]
+    t_hand = np.linalg.solve(u.T, [0.0, mass * 9.81])  # the two taut cables hold the weight
+    np.testing.assert_allclose(T[:2], t_hand, rtol=1e-6)
+    taut = rig.scenario.with_changes(mechanism={"tension_min_N": 2.0})
+    res = Rig(taut, truth_seed=0).execute(c)
     np.testing.assert_array_equal(res.ok, [True, False, True])
-    assert res.messages[0] == "" and "row 2" in res.messages[1] and "outside" in res.messages[1]
+    assert res.messages[0] == "" and "row 2" in res.messages[1]
+    assert "outside the wrench-feasible workspace" in res.messages[1]
+    assert "tensions in [2, inf] N" in res.messages[1]
     assert np.all(np.isfinite(res.position_mm))
-    strict = Rig("li2023", truth_seed=0, on_fault="raise")
+    strict = Rig(taut, truth_seed=0, on_fault="raise")
     before = strict.friction_state
     with pytest.raises(RigFault, match="row 2"):
         strict.execute(c)

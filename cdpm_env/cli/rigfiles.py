@@ -472,14 +472,14 @@ def read_measured_csv(path, mechanism: Mechanism, *, min_rows: int = 1) -> Measu
         if not np.all(inside):
             r = int(np.flatnonzero(~inside)[0])
             raise RigIOError(f"{path}: {t.where(r)}, columns x_cmd_mm,y_cmd_mm: "
-                             f"{cmd[r].tolist()} is outside the workspace")
+                             f"{cmd[r].tolist()} is outside the wrench-feasible workspace")
         cmd = nominal_commands(mechanism, cmd)
     return MeasuredData(cmd, y, kind, t.lines)
 
 
 def read_trajectory_csv(path, mechanism: Mechanism | None = None) -> np.ndarray:
     """Read ``trajectory.csv`` (``x_mm,y_mm``), (n, 2); with ``mechanism`` the points must lie in
-    its workspace (1 mm inside the exit points' convex hull)."""
+    its wrench-feasible workspace (1 mm margin, :meth:`Mechanism.contains`)."""
     return read_trajectory_table(path, mechanism).values
 
 
@@ -501,7 +501,7 @@ def read_trajectory_table(path, mechanism: Mechanism | None = None) -> CsvTable:
         if not np.all(inside):
             r = int(np.flatnonzero(~inside)[0])
             raise RigIOError(f"{path}: {t.where(r)}, columns x_mm,y_mm: "
-                             f"{t.values[r].tolist()} is outside the workspace")
+                             f"{t.values[r].tolist()} is outside the wrench-feasible workspace")
     return t
 
 

@@ -309,7 +309,8 @@ class GeometricCompensation(CommandLayer):
             if n_points < 1:
                 raise ValueError(f"n_points must be >= 1, got {n_points}")
             points_mm = targets.workspace_points(
-                n_points, seed=points_seed, anchors_mm=env.unwrapped.mechanism.anchors_mm
+                n_points, seed=points_seed, anchors_mm=env.unwrapped.mechanism.anchors_mm,
+                mechanism=env.unwrapped.mechanism,
             )
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         self.solver = solver

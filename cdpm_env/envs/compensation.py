@@ -11,6 +11,7 @@ from gymnasium import spaces
 
 from cdpm_env import validation
 from cdpm_env.model import kinematics
+from cdpm_env.model.workspace import check_in_workspace
 from cdpm_env.sim.rig import DYNAMIC_MODES, FIDELITIES, Rig
 from cdpm_env.sim.scenario import load_scenario
 from cdpm_env.task import families, targets
@@ -29,23 +30,26 @@ STATIC_FIDELITIES = ("quasi_static", "kinematic")
 
 def resolve_trajectory(trajectory: Any, static_seed: int = 0,
                        rng: np.random.Generator | None = None,
-                       anchors_mm: np.ndarray | None = None) -> np.ndarray:
+                       anchors_mm: np.ndarray | None = None, *, mechanism=None) -> np.ndarray:
     """Targets ``(n, 2)`` mm of a trajectory name or array.
 
     ``"line"`` (ISO 9283 P2P3), ``"circle"`` (Section 3.2.2), ``"static"`` (50 points in the
     520 mm test square, seeded by ``static_seed``), ``"workspace"`` (50 points in the workspace,
     Section 4.3, seeded by ``static_seed``), ``"random"`` (a line, arc or spline of
     :func:`cdpm_env.task.families.random_trajectory` drawn from ``rng``, default
-    ``default_rng(static_seed)``) or an ``(n, 2)`` array.
+    ``default_rng(static_seed)``) or an ``(n, 2)`` array. With ``mechanism`` the workspace
+    points and random paths are drawn in its workspace box and wrench-feasible workspace.
     """
     if isinstance(trajectory, str):
         if trajectory == "static":
             return targets.static_points(50, seed=static_seed)
         if trajectory == "workspace":
-            return targets.workspace_points(50, seed=static_seed, anchors_mm=anchors_mm)
+            return targets.workspace_points(50, seed=static_seed, anchors_mm=anchors_mm,
+                                            mechanism=mechanism)
         if trajectory == "random":
             rng = np.random.default_rng(static_seed) if rng is None else rng
-            return families.random_trajectory(rng, RANDOM_TRAJECTORY_POINTS, anchors_mm=anchors_mm)
+            return families.random_trajectory(rng, RANDOM_TRAJECTORY_POINTS, anchors_mm=anchors_mm,
+                                              mechanism=mechanism)
         if trajectory in ("line", "circle"):
             return targets.named(trajectory)
         raise ValueError(f"unknown trajectory {trajectory!r}; known: {', '.join(TRAJECTORY_NAMES)}, "
@@ -117,9 +121,10 @@ class CompensationEnv(gym.Env):
     | 6+2m | progress, k / n | 1 | 0.0 | 1.0 |
     | 7+2m, 8+2m | (dynamic only) end-effector velocity at the end of the last step, tanh(v / 500 mm/s) | 1 | -1.0 | 1.0 |
 
-    Bounds: the targets lie in the exit points' convex hull, inside the frame's bounding box,
-    so the first three slices are in their ranges by geometry; the others are bounded by
-    construction.
+    Bounds: the targets lie in the wrench-feasible workspace and in the workspace box (c its
+    centre, h its half size: ``[mechanism] workspace_box_mm``, default the exits' bounding box),
+    D is the diagonal of the box and the exits together, so the first three slices are in their
+    ranges by geometry; the others are bounded by construction.
 
     ## Rewards
 
@@ -246,10 +251,13 @@ class CompensationEnv(gym.Env):
 
         m = self.mechanism.m
         anchors = self.mechanism.anchors_mm
-        lo, hi = anchors.min(axis=0), anchors.max(axis=0)
+        lo, hi = self.mechanism.box_mm  # the exits' bounding box unless the scenario gives one
         self._centre_mm = (lo + hi) / 2
         self._half_size_mm = (hi - lo) / 2
-        self._diagonal_mm = float(np.hypot(*(hi - lo)))
+        # D: the diagonal of the box and the exits together (a length from an exit to a target
+        # in the box is at most D); the exits' bounding box when they span the box
+        both_lo, both_hi = np.minimum(lo, anchors.min(axis=0)), np.maximum(hi, anchors.max(axis=0))
+        self._diagonal_mm = float(np.hypot(*(both_hi - both_lo)))
         self._shrink = 1.0 - self.mechanism.pretension_N / self.mechanism.cable_EA_N
         self._set_targets(self._resolve(trajectory, None))
 
@@ -295,9 +303,16 @@ class CompensationEnv(gym.Env):
         return -self._diagonal_mm
 
     def _resolve(self, trajectory: Any, rng: np.random.Generator | None) -> np.ndarray:
-        pts = resolve_trajectory(trajectory, self.static_seed, rng, self.mechanism.anchors_mm)
-        return validation.check_inside_workspace(self.mechanism.anchors_mm, pts, "trajectory",
-                                                 margin_mm=1.0)
+        pts = resolve_trajectory(trajectory, self.static_seed, rng, self.mechanism.anchors_mm,
+                                 mechanism=self.mechanism)
+        check_in_workspace(self.mechanism, pts, "trajectory", margin_mm=1.0)
+        lo, hi = self.mechanism.box_mm
+        row = validation.first_row(np.any((pts < lo) | (pts > hi), axis=1))
+        if row is not None:
+            raise ValueError(f"trajectory {validation.row_label(row)} {pts[row].tolist()} lies "
+                             f"outside the workspace box {[lo.tolist(), hi.tolist()]} mm "
+                             "([mechanism] workspace_box_mm, default the exits' bounding box)")
+        return pts
 
     def _set_targets(self, pts: np.ndarray) -> None:
         """The episode's targets and everything the env derives from them."""

@@ -12,7 +12,8 @@ prior-scaled coordinates (x / prior sigma), the Fisher information of a plan is
 and the plan maximises log det M, i.e. minimises the volume of the posterior ellipsoid.
 
 Greedy, sequential selection. Poses are added one at a time from a candidate grid (default: the
-520 mm test square of the paper, 20 mm spacing, which covers the line P2P3 and the circle);
+520 mm test square of the paper, 20 mm spacing, which covers the line P2P3 and the circle; the
+candidates outside the mechanism's wrench-feasible workspace, 1 mm margin, are dropped);
 each step adds the candidate with the largest gain ``log det(I_2 + J_c M^-1 J_c^T)`` (the
 matrix determinant lemma). A candidate may be chosen again (a second measurement of a pose,
 approached from elsewhere).
@@ -159,6 +160,12 @@ def plan_measurements(
         candidates_mm, dtype=np.float64)
     if cand.ndim != 2 or cand.shape[1] != 2 or cand.shape[0] < 1:
         raise ValueError(f"candidates_mm must be (K, 2), got {cand.shape}")
+    inside = mechanism.contains(cand, margin_mm=1.0)  # the wrench-feasible workspace
+    if not inside.all():
+        cand = cand[inside]
+        if cand.shape[0] == 0:
+            raise ValueError("no candidate pose lies in the wrench-feasible workspace; give "
+                             "region_mm or candidates_mm inside it")
     model, W, M = _setup(mechanism, prior, noise_sigma_mm, fit, pulley_radius_mm)
     M = M.copy()
     C = nominal_commands(mechanism, cand)  # (K, m)

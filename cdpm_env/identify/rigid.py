@@ -130,7 +130,8 @@ class RigidModel:
     def predict(self, lengths_mm: np.ndarray, P0_mm: np.ndarray | None = None) -> np.ndarray:
         """Positions ``(n, 2)`` the model reaches for commanded geometric lengths ``(n, m)``: forward
         kinematics of ``a + da`` with lengths ``l + dl`` (Eq. 13). Raises
-        :class:`~cdpm_env.model.kinematics.ForwardKinematicsError` for a row outside the workspace."""
+        :class:`~cdpm_env.model.kinematics.ForwardKinematicsError` for a row that did not
+        converge (a pose outside the exits' hull is no error)."""
         lengths = validation.as_rows(lengths_mm, self.m, "lengths_mm", finite=False)
         return forward_kinematics(self.anchors_mm, lengths + self.zero_length_mm, P0_mm)
 

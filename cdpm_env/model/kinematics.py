@@ -16,7 +16,7 @@ from cdpm_env import validation
 
 
 class ForwardKinematicsError(RuntimeError):
-    """Forward kinematics did not converge, or converged outside the workspace."""
+    """Forward kinematics did not converge."""
 
 
 def _anchors(anchors: np.ndarray, n: int) -> np.ndarray:
@@ -138,10 +138,20 @@ class ForwardKinematicsResult:
 
 
 def _inside_hull(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
-    return validation.inside_hull(validation.hull_equations(anchors), P, 1e-9)
+    """(n,) bool inside the exits' convex hull; all False when the hull has no interior (two
+    or collinear exits, a suspended beam)."""
+    from scipy.spatial import QhullError
+
+    try:
+        eq = validation.hull_equations(anchors)
+    except QhullError:
+        return np.zeros(P.shape[0], dtype=bool)
+    return validation.inside_hull(eq, P, 1e-9)
 
 
 _EPS = float(np.finfo(np.float64).eps)
+#: rms residual, relative to the mean length, above which a row inside the hull is re-solved
+RETRY_RESIDUAL = 1e-4
 
 
 def _fk_terms(ax, ay, Px, Py, lengths):
@@ -193,6 +203,12 @@ def solve_forward_kinematics(
 
     Minimises sum_i (||a_i - P|| - l_i)^2 for every row of ``lengths`` ``(n, m)``. The default start
     is the centroid of the anchors, from which it converges for any pose inside their convex hull.
+    Without ``P0``, a row that did not converge or ended outside the hull is solved again from
+    the linear trilateration (exact for consistent lengths, m >= 3 non-collinear exits) and from
+    the hanging start, the centroid lowered by the row's mean length (a suspended rig's pose,
+    below its exits; with two exits the lower of the two circle intersections), and the best
+    (the lowest residual, by more than 1e-9 mm) is kept; a row inside the hull whose rms residual is below
+    ``RETRY_RESIDUAL`` times its mean length is not re-solved.
     Each step solves ``(H + lam tr(H)/2 I) dP = sum_i r_i u_i`` with the exact Hessian H (so the
     convergence is quadratic also when a redundant mechanism's lengths do not meet in one point),
     accepts it if the cost does not increase (beyond round-off), and adapts lam (Levenberg-Marquardt). A point is
@@ -206,6 +222,53 @@ def solve_forward_kinematics(
     a3 = _anchors(a, n)
     centroid = a3.mean(axis=1)  # (1 or n, 2)
     P = _start_positions(centroid, n, P0)
+    res = _newton_fk(a3, lengths, P, centroid, m, tol_mm, max_iter)
+    # a row inside the hull with a small residual is the global minimum; the others may be a
+    # local one (far outside the hull, or a suspended rig's mirror image above its exits)
+    retry = ~(res.converged & res.inside) | (res.residual_mm > RETRY_RESIDUAL * lengths.mean(axis=1))
+    if P0 is not None or not np.any(retry):
+        return res
+    rows = np.flatnonzero(retry)
+    c_rows = np.broadcast_to(centroid, (n, 2))[rows]
+    a_rows = a3 if a3.shape[0] == 1 else a3[rows]
+    c_arg = c_rows if a3.shape[0] > 1 else centroid
+    hanging = c_rows - np.stack([np.zeros(rows.size), lengths[rows].mean(axis=1)], axis=1)
+    for start in (_trilateration(a_rows, lengths[rows]), hanging):
+        if start is None:
+            continue
+        alt = _newton_fk(a_rows, lengths[rows], start, c_arg, m, tol_mm, max_iter)
+        res = _keep_better(res, rows, alt)
+    return res
+
+
+def _trilateration(a3: np.ndarray, lengths: np.ndarray) -> np.ndarray | None:
+    """The linear least-squares position (n, 2) of ||a_i - P||^2 = l_i^2 minus their mean
+    (exact for consistent lengths), or None when the exits are collinear (rank 1)."""
+    A = -2.0 * (a3 - a3.mean(axis=1, keepdims=True))  # (1 or n, m, 2)
+    if np.any(np.linalg.svd(A, compute_uv=False)[:, 1] <= 1e-9 * np.abs(A).max()):
+        return None
+    a2 = np.einsum("nij,nij->ni", a3, a3)
+    L2 = lengths * lengths
+    b = L2 - L2.mean(axis=1, keepdims=True) - (a2 - a2.mean(axis=1, keepdims=True))
+    return np.einsum("nji,nj->ni", np.linalg.pinv(A).transpose(0, 2, 1), b) if A.shape[0] > 1 \
+        else b @ np.linalg.pinv(A[0]).T
+
+
+def _keep_better(res: ForwardKinematicsResult, rows: np.ndarray, alt: ForwardKinematicsResult
+                 ) -> ForwardKinematicsResult:
+    """``res`` with rows ``rows`` replaced where ``alt`` (their solution from another start) is
+    better: a lower cost (a "converged" row of a large residual is a stationary point that is
+    not the minimum, e.g. a two-cable rig's start on the line of its exits)."""
+    better = alt.residual_mm < res.residual_mm[rows] * (1 - 1e-9) - 1e-9
+    pick = rows[better]
+    out = [np.array(x, copy=True) for x in (res.position_mm, res.residual_mm, res.converged,
+                                            res.inside)]
+    for arr, new in zip(out, (alt.position_mm, alt.residual_mm, alt.converged, alt.inside)):
+        arr[pick] = new[better]
+    return ForwardKinematicsResult(*out, max(res.iterations, alt.iterations))
+
+
+def _newton_fk(a3, lengths, P, centroid, m, tol_mm, max_iter) -> ForwardKinematicsResult:
     out = _FKSolution(P)
     work = _NewtonWorkingSet(a3, lengths, P)
     it = 0
@@ -322,21 +385,25 @@ class _NewtonWorkingSet:
 
 
 def forward_kinematics(
-    anchors: np.ndarray, lengths: np.ndarray, P0: np.ndarray | None = None
-) -> np.ndarray:
+    anchors: np.ndarray, lengths: np.ndarray, P0: np.ndarray | None = None, *,
+    flags: bool = False,
+):
     """Positions ``(n, 2)`` mm whose cable lengths best fit ``lengths`` ``(n, m)`` in least squares.
 
-    Raises :class:`ForwardKinematicsError` naming the first bad row if a point did not converge or
-    its solution lies outside the anchors' convex hull. Use :func:`solve_forward_kinematics` for
-    per-point flags instead of an exception.
+    A pose outside the exits' convex hull is no error (a suspended rig works there): with
+    ``flags=True`` the :class:`ForwardKinematicsResult` is returned (``converged``, ``inside``
+    the hull, ``residual_mm`` per row) and nothing is raised; otherwise the positions, and
+    :class:`ForwardKinematicsError` naming the first row that did not converge.
     """
     res = solve_forward_kinematics(anchors, lengths, P0)
-    bad = ~(res.converged & res.inside)
+    if flags:
+        return res
+    bad = ~res.converged
     if np.any(bad):
         row = int(np.flatnonzero(bad)[0])
-        why = "did not converge" if not res.converged[row] else "lies outside the anchors' hull"
         raise ForwardKinematicsError(
-            f"forward kinematics {validation.row_label(row)} {why} (position {res.position_mm[row].tolist()}, "
-            f"residual {res.residual_mm[row]:.3g} mm); {int(bad.sum())} of {bad.size} rows bad"
+            f"forward kinematics {validation.row_label(row)} did not converge (position "
+            f"{res.position_mm[row].tolist()}, residual {res.residual_mm[row]:.3g} mm); "
+            f"{int(bad.sum())} of {bad.size} rows bad"
         )
     return res.position_mm

@@ -1,6 +1,6 @@
 """The nominal mechanism: what the controller and every compensator know.
 
-A planar cable-driven parallel mechanism with m >= 3 cables whose exit points ``A_i`` (the
+A planar cable-driven parallel mechanism with m >= 2 cables whose exit points ``A_i`` (the
 pulleys) are fixed in the world frame O-XY (centre of the frame plane, x right, y up, mm). The
 end-effector of mass ``mass_kg`` hangs from the cables at its centre G. The cables are linear
 springs of axial stiffness ``cable_EA_N``; the controller keeps them taut with ``pretension_N``.
@@ -21,9 +21,7 @@ from typing import Any
 import numpy as np
 
 from cdpm_env import validation
-from cdpm_env.values import number
-
-GRAVITY_M_S2 = 9.81
+from cdpm_env.values import GRAVITY_M_S2, number
 
 def check_table_keys(where: str, table: Any, keys: tuple[str, ...]) -> None:
     """Raise ``ValueError`` naming the table unless ``table`` is a mapping with exactly ``keys``."""
@@ -44,7 +42,9 @@ def weight_of(mass_kg: float) -> np.ndarray:
 
 MECHANISM_KEYS = ("anchors_mm", "mass_kg", "cable_EA_N", "pretension_N")
 #: Design values a file may leave out, with their defaults (fixed exit points, linear drives).
-MECHANISM_OPTIONAL = {"pulley_radius_mm": 0.0, "drive_type": "linear", "drum_radius_mm": 0.0}
+MECHANISM_OPTIONAL = {"pulley_radius_mm": 0.0, "drive_type": "linear", "drum_radius_mm": 0.0,
+                      "tension_min_N": 0.0, "tension_max_N": float("inf"),
+                      "workspace_box_mm": None}
 DRIVE_TYPES = ("linear", "winch")
 
 
@@ -56,8 +56,12 @@ def _finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> floa
 def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:
     """Return ``anchors_mm`` as a read-only float64 ``(m, 2)`` array or raise ``ValueError``.
 
-    Requires m >= 3 finite, pairwise distinct exit points that are not all on one line (a planar
-    mechanism whose anchors are collinear cannot hold a pose against gravity in 2 DOF).
+    Requires m >= 2 finite, pairwise distinct exit points. Collinear exit points are allowed (a
+    suspended rig hangs under a beam of exits, and two exits are always collinear; gravity
+    closes the force balance), unless their line is vertical: then no pose off that line can
+    be held against gravity (every cable force points towards the line, gravity along it).
+    Whether a pose is reachable is the wrench-feasible workspace's question
+    (:mod:`cdpm_env.model.workspace`).
     """
     try:
         a = np.array(anchors_mm, dtype=np.float64)
@@ -65,8 +69,8 @@ def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:
         raise ValueError(f"{name} must be an (m, 2) array of numbers") from None
     if a.ndim != 2 or a.shape[1] != 2:
         raise ValueError(f"{name} must have shape (m, 2), got {a.shape}")
-    if a.shape[0] < 3:
-        raise ValueError(f"{name} needs m >= 3 cables, got m = {a.shape[0]}")
+    if a.shape[0] < 2:
+        raise ValueError(f"{name} needs m >= 2 cables, got m = {a.shape[0]}")
     validation.check_finite_rows(a, name)
     diff = a[:, None, :] - a[None, :, :]
     dist = np.hypot(diff[..., 0], diff[..., 1])
@@ -75,11 +79,26 @@ def validate_anchors(anchors_mm: Any, name: str = "anchors_mm") -> np.ndarray:
         i, j = np.unravel_index(np.argmin(dist), dist.shape)
         raise ValueError(f"{name} rows {min(i, j) + 1} and {max(i, j) + 1} are the same point")
     centred = a - a.mean(axis=0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if sv[1] <= 1e-9 * max(sv[0], 1.0):
-        raise ValueError(f"{name} are collinear: the mechanism has no planar workspace")
+    _, sv, vt = np.linalg.svd(centred)
+    if sv[1] <= 1e-9 * max(sv[0], 1.0) and abs(vt[0, 0]) <= 1e-9:
+        raise ValueError(f"{name} lie on one vertical line: no pose off it can be held "
+                         "against gravity")
     a.setflags(write=False)
     return a
+
+
+def _box(value: Any, anchors_mm: np.ndarray) -> tuple | None:
+    """``workspace_box_mm`` as a tuple (xmin, xmax, ymin, ymax), validated, or None."""
+    if value is None:
+        return None
+    try:
+        b = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError("workspace_box_mm must be [xmin, xmax, ymin, ymax] in mm") from None
+    if b.shape != (4,) or not np.all(np.isfinite(b)) or not (b[0] < b[1] and b[2] < b[3]):
+        raise ValueError(f"workspace_box_mm must be 4 finite numbers [xmin, xmax, ymin, ymax] "
+                         f"with xmin < xmax and ymin < ymax, got {value!r}")
+    return tuple(float(v) for v in b)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +117,12 @@ class Mechanism:
         ``"winch"`` (a drum of ``drum_radius_mm`` winds the cable).
     drum_radius_mm : design drum radius of a winch (> 0 for ``"winch"``, 0 for ``"linear"``);
         the drum circumference 2 pi R is the period of the winding error (docs/physics.md).
+    tension_min_N, tension_max_N : the cables' tension limits, 0 <= T_min <= T_max (T_max may
+        be inf, the default: no upper limit); they define the wrench-feasible workspace
+        (:mod:`cdpm_env.model.workspace`).
+    workspace_box_mm : (xmin, xmax, ymin, ymax), the region where targets, calibration points
+        and training paths are drawn; default None: the exit points' bounding box (a suspended
+        rig, whose exits lie on one beam, must give it).
     """
 
     anchors_mm: np.ndarray
@@ -107,6 +132,9 @@ class Mechanism:
     pulley_radius_mm: float = 0.0
     drive_type: str = "linear"
     drum_radius_mm: float = 0.0
+    tension_min_N: float = 0.0
+    tension_max_N: float = float("inf")
+    workspace_box_mm: tuple | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "anchors_mm", validate_anchors(self.anchors_mm))
@@ -129,11 +157,37 @@ class Mechanism:
             raise ValueError("drum_radius_mm must be > 0 for drive_type 'winch' and 0 for "
                              f"'linear', got {R} with {self.drive_type!r}")
         object.__setattr__(self, "drum_radius_mm", R)
+        t_lo = number(self.tension_min_N, "tension_min_N", ge=0.0)
+        try:
+            t_hi = float(self.tension_max_N)
+        except (TypeError, ValueError):
+            raise ValueError(f"tension_max_N must be a number, got {self.tension_max_N!r}") from None
+        if np.isnan(t_hi) or t_hi < t_lo or t_hi <= 0:
+            raise ValueError(f"tension_max_N must be > 0 and >= tension_min_N ({t_lo}), got "
+                             f"{self.tension_max_N!r}")
+        object.__setattr__(self, "tension_min_N", t_lo)
+        object.__setattr__(self, "tension_max_N", t_hi)
+        box = _box(self.workspace_box_mm, self.anchors_mm)
+        if box is None:
+            lo, hi = self.anchors_mm.min(axis=0), self.anchors_mm.max(axis=0)
+            if not np.all(hi > lo):
+                raise ValueError("workspace_box_mm is needed when the exit points' bounding box "
+                                 f"is flat (exits from {lo.tolist()} to {hi.tolist()})")
+        object.__setattr__(self, "workspace_box_mm", box)
 
     @property
     def drum_circumference_mm(self) -> float:
         """2 pi R of a winch's drum (0 for linear drives): the period of the winding error."""
         return 2.0 * np.pi * self.drum_radius_mm
+
+    @property
+    def box_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """The workspace box as (lo (2,), hi (2,)) mm: ``workspace_box_mm``, or the exit points'
+        bounding box when it is not given."""
+        if self.workspace_box_mm is None:
+            return self.anchors_mm.min(axis=0), self.anchors_mm.max(axis=0)
+        x0, x1, y0, y1 = self.workspace_box_mm
+        return np.array([x0, y0]), np.array([x1, y1])
 
     @property
     def m(self) -> int:
@@ -169,9 +223,12 @@ class Mechanism:
         return commands_mm / (1.0 - self.pretension_N / self.cable_EA_N)
 
     def contains(self, points_mm: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
-        """(n,) bool: which points lie inside the anchors' convex hull, ``margin_mm`` inside it."""
+        """(n,) bool: which points lie ``margin_mm`` inside the wrench-feasible workspace (tension
+        limits ``tension_min_N`` .. ``tension_max_N``, gravity; :mod:`cdpm_env.model.workspace`)."""
+        from cdpm_env.model.workspace import mechanism_feasible
+
         pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
-        return validation.inside_hull(validation.hull_equations(self.anchors_mm), pts, -margin_mm)
+        return mechanism_feasible(self, pts, margin_mm=margin_mm)
 
     def to_mapping(self) -> dict:
         """The ``[mechanism]`` table of a scenario TOML (optional design values only where they
@@ -184,7 +241,8 @@ class Mechanism:
         }
         for k, default in MECHANISM_OPTIONAL.items():
             if getattr(self, k) != default:
-                out[k] = getattr(self, k)
+                v = getattr(self, k)
+                out[k] = list(v) if isinstance(v, tuple) else v
         return out
 
     @classmethod

@@ -182,9 +182,12 @@ def solve_forward_kinematics(anchors_mm, lengths_mm, attachments_mm, X0=None, *,
         converged |= (np.linalg.norm(step / scale, axis=1) < tol) | (lam > 1e10)
         if np.all(converged):
             break
-    from scipy.spatial import ConvexHull
+    from scipy.spatial import ConvexHull, QhullError
 
-    eq = ConvexHull(a).equations
     pts = attachment_positions(X, b).reshape(-1, 2)
-    inside = np.all(pts @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1).reshape(n, m).all(axis=1)
+    try:
+        eq = ConvexHull(a).equations
+        inside = np.all(pts @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1).reshape(n, m).all(axis=1)
+    except QhullError:  # two or collinear exits: no interior
+        inside = np.zeros(n, dtype=bool)
     return PoseResult(X, np.sqrt(cost / m), converged & np.isfinite(cost), inside, it)

@@ -17,8 +17,9 @@ continues exactly where the original would.
 
 Faults. Commands that are not finite, not positive or not of shape (n, m) raise ``ValueError``
 naming the shape or the row. Commands that are valid numbers but physically unreachable are
-*reported* by default: a row whose equilibrium lies outside the frame (the convex hull of the
-true exit points), whose cables are all slack, or whose equilibrium did not converge has
+*reported* by default: a row whose equilibrium lies outside the wrench-feasible workspace (no
+tensions within the ``[mechanism]`` limits hold the end-effector there against gravity, with the
+true exit points and mass: :mod:`cdpm_env.model.workspace`), whose cables are all slack, or whose equilibrium did not converge has
 ``ok = False`` and a message naming the row in ``messages[row]``; its ``position_mm`` is the
 solver's last (finite) estimate, never NaN, but not to be trusted. ``Rig(..., on_fault="raise")``
 raises :class:`RigFault` naming the first bad row instead, before the rig's state changes.
@@ -38,6 +39,7 @@ from cdpm_env import validation
 from cdpm_env.model import statics
 from cdpm_env.model.friction import PlayState, play_operator
 from cdpm_env.model.kinematics import jacobian, pseudo_inverse, solve_forward_kinematics
+from cdpm_env.model.workspace import PointMassWorkspace, describe_limits
 from cdpm_env.sim.scenario import RigTruth, Scenario, draw_truth, load_scenario, simulation
 from cdpm_env.values import number
 
@@ -49,7 +51,7 @@ DYNAMIC_MODES = ("settle", "run")
 
 
 class RigFault(RuntimeError):
-    """A command the rig cannot execute (end-effector outside the frame, all cables slack, no
+    """A command the rig cannot execute (end-effector outside the workspace, all cables slack, no
     equilibrium). Raised only with ``on_fault="raise"``; the message names the row."""
 
 
@@ -176,7 +178,9 @@ class Rig:
         self.truth: RigTruth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
         self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
         self.measurements = 0
-        self._hull = validation.hull_equations(self.truth.anchors_mm)
+        mech = self.mechanism
+        self._workspace = PointMassWorkspace(self.truth.anchors_mm, self.truth.mass_kg,
+                                             mech.tension_min_N, mech.tension_max_N)
         self._half_width = self.truth.friction_half_width_mm
         self._law = self.truth.cable_law
         self._creep_law = self.truth.creep
@@ -327,7 +331,8 @@ class Rig:
                                       copy=True)
 
     def _inside(self, P: np.ndarray) -> np.ndarray:
-        return validation.inside_hull(self._hull, P)
+        """(n,) bool: the poses inside the true rig's wrench-feasible workspace."""
+        return self._workspace.feasible(P)
 
     @_in_simulation
     def execute(self, commands_mm: Any, *, measure: Any = True) -> RigResult:
@@ -368,7 +373,9 @@ class Rig:
                 messages[k] = f"{validation.row_label(k)}: every cable is slack (end-effector at {P[k].tolist()})"
             elif not inside[k]:
                 messages[k] = (
-                    f"{validation.row_label(k)}: the end-effector is outside the frame at {P[k].round(3).tolist()}"
+                    f"{validation.row_label(k)}: the end-effector is outside the wrench-feasible "
+                    f"workspace at {P[k].round(3).tolist()} (no {describe_limits(self.mechanism)} "
+                    "hold it against gravity)"
                 )
             else:
                 messages[k] = f"{validation.row_label(k)}: {what}"

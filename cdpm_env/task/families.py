@@ -15,8 +15,11 @@ instead, drawn from a caller's ``numpy.random.Generator``:
   sampled at ``n`` equally spaced parameter values.
 
 The region is the workspace box of :func:`cdpm_env.task.targets.workspace_points` (the frame's
-bounding box shrunk to ``fraction`` about its centre). A draw with a point outside it, or outside
-the exit points' convex hull less ``margin_mm``, is rejected and drawn again (rejection sampling:
+bounding box, or a ``mechanism``'s workspace box, shrunk to ``fraction`` about its centre). A
+draw with a point outside it, or not ``margin_mm`` inside the wrench-feasible workspace
+(:mod:`cdpm_env.model.workspace`; without ``mechanism``: a point mass on ``anchors_mm`` with
+tensions in [0, inf), which is the exits' convex hull and the region below them where the mass
+can hang), is rejected and drawn again (rejection sampling:
 the accepted paths are the family's draws conditioned on lying inside); after ``max_tries``
 rejections a ``RuntimeError`` says so.
 """
@@ -25,8 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.spatial import ConvexHull
-
+from cdpm_env.model.workspace import PointMassWorkspace
 from cdpm_env.task.targets import LI2023_ANCHORS_MM
 
 KINDS = ("line", "arc", "spline")
@@ -72,6 +74,7 @@ def random_trajectory(
     radius_mm: tuple[float, float] = (50.0, 300.0),
     n_knots: int = 4,
     max_tries: int = 1000,
+    mechanism=None,
 ) -> np.ndarray:
     """One path of the family, ``(n, 2)`` mm; its kind is drawn uniformly from ``kinds``.
 
@@ -88,9 +91,15 @@ def random_trajectory(
         raise ValueError(f"kinds must be a non-empty subset of {KINDS}, got {kinds!r}")
     if not (0 < fraction <= 1):
         raise ValueError(f"fraction must be in (0, 1], got {fraction}")
-    a = LI2023_ANCHORS_MM if anchors_mm is None else np.asarray(anchors_mm, dtype=np.float64)
-    centre, half = _region(a, fraction)
-    hull = ConvexHull(a).equations
+    if mechanism is not None:
+        lo, hi = mechanism.box_mm
+        centre, half = (lo + hi) / 2, fraction * (hi - lo) / 2
+        ws = PointMassWorkspace(mechanism.anchors_mm, mechanism.mass_kg, mechanism.tension_min_N,
+                                mechanism.tension_max_N)
+    else:
+        a = LI2023_ANCHORS_MM if anchors_mm is None else np.asarray(anchors_mm, dtype=np.float64)
+        centre, half = _region(a, fraction)
+        ws = PointMassWorkspace(a, 1.0)
     for _ in range(max_tries):
         kind = kinds[int(rng.integers(len(kinds)))]
         if kind == "line":
@@ -102,8 +111,7 @@ def random_trajectory(
         if pts is None:
             continue
         in_box = np.all(np.abs(pts - centre) <= half)
-        in_hull = np.all(pts @ hull[:, :2].T + hull[:, 2] <= -margin_mm)
-        if in_box and in_hull:
+        if in_box and np.all(ws.feasible(pts, margin_mm)):
             return pts
     raise RuntimeError(f"random_trajectory: no path of kinds {kinds} inside the workspace after "
                        f"{max_tries} draws (fraction {fraction}, margin {margin_mm} mm)")

@@ -95,9 +95,16 @@ def workspace_points(
     seed: int | np.random.Generator = 0,
     anchors_mm: np.ndarray | None = None,
     fraction: float = 0.7,
+    mechanism=None,
+    max_rounds: int = 100,
 ) -> np.ndarray:
     """``n`` points uniform in the workspace: the anchors' bounding box shrunk to ``fraction`` of
     its size about its centre, ``(n, 2)`` mm (default anchors: the li2023 frame, 1500 x 2100 mm).
+
+    With ``mechanism`` the box is its workspace box (``workspace_box_mm``, default the exits'
+    bounding box) and the points are drawn uniform in its intersection with the wrench-feasible
+    workspace: rejected points are drawn again, in order, round after round (at most
+    ``max_rounds``); when no point is rejected the draws are those without ``mechanism``.
 
     These are the paper's "fifty static position points in the workspace" (Section 4.3), which
     reach out towards the frame, where the error field is largest, unlike the 520 mm test square.
@@ -107,13 +114,25 @@ def workspace_points(
         raise ValueError(f"n must be >= 1, got {n}")
     if not (0 < fraction <= 1):
         raise ValueError(f"fraction must be in (0, 1], got {fraction}")
-    if anchors_mm is None:
-        anchors_mm = LI2023_ANCHORS_MM
-    a = np.asarray(anchors_mm, dtype=np.float64)
-    lo, hi = a.min(axis=0), a.max(axis=0)
+    if mechanism is not None:
+        lo, hi = mechanism.box_mm
+    else:
+        if anchors_mm is None:
+            anchors_mm = LI2023_ANCHORS_MM
+        a = np.asarray(anchors_mm, dtype=np.float64)
+        lo, hi = a.min(axis=0), a.max(axis=0)
     centre, half = (lo + hi) / 2, fraction * (hi - lo) / 2
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    return centre + rng.uniform(-1.0, 1.0, size=(n, 2)) * half
+    P = centre + rng.uniform(-1.0, 1.0, size=(n, 2)) * half
+    if mechanism is None:
+        return P
+    for _ in range(max_rounds):
+        bad = ~mechanism.contains(P, margin_mm=1.0)
+        if not bad.any():
+            return P
+        P[bad] = centre + rng.uniform(-1.0, 1.0, size=(int(bad.sum()), 2)) * half
+    raise RuntimeError(f"workspace_points: points still outside the wrench-feasible workspace "
+                       f"after {max_rounds} rounds (box {lo.tolist()} .. {hi.tolist()} mm)")
 
 
 def named(name: str, **kwargs) -> np.ndarray:
