@@ -18,7 +18,8 @@ evaluated relative to the current point (spring energy change minus w . step), s
 is not blinded by the cancellation in w . P.
 
 Start: ``P0`` if given, else a linear trilateration of the free lengths stretched by a typical
-working strain ``START_STRAIN`` = 0.002 (the least-squares solution of ||a_i - P||^2 = l_i^2 after
+working strain ``START_STRAIN`` = 0.002 (for exits near one line, a suspended rig's beam, where
+it is ill-conditioned, the better of it and the hanging start below the exits) (the least-squares solution of ||a_i - P||^2 = l_i^2 after
 subtracting the mean equation: one 2 x m matrix product, exact for consistent rigid lengths, i.e.
 the rigid forward kinematics in closed form and far cheaper than an iterative FK). The start only
 changes the iteration count (typically 5 Newton steps from it to 1e-9 N).
@@ -78,6 +79,26 @@ def trilateration(anchors_mm: np.ndarray, lengths_mm: np.ndarray) -> np.ndarray:
     L2 = L * L
     b = L2 - L2.mean(axis=1, keepdims=True) - (a2 - a2.mean())
     return b @ M.T
+
+
+def _nearly_collinear(anchors_mm: np.ndarray, ratio: float = 0.05) -> bool:
+    """True for exits on (or near) one line, a suspended rig's beam: their trilateration is
+    ill-conditioned (exactly singular for two exits)."""
+    sv = np.linalg.svd(anchors_mm - anchors_mm.mean(axis=0), compute_uv=False)
+    return bool(sv[1] <= ratio * sv[0])
+
+
+def _hanging_start(anchors_mm: np.ndarray, lengths_mm: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Per row, the better (in rms length residual) of ``start`` and the hanging start, the
+    exits' centroid lowered by the mean length (a suspended pose), for exits near one line."""
+    hang = anchors_mm.mean(axis=0) - np.stack([np.zeros(len(lengths_mm)), lengths_mm.mean(axis=1)], axis=1)
+
+    def misfit(P):
+        d = np.linalg.norm(anchors_mm[None] - P[:, None], axis=2) - lengths_mm
+        return np.einsum("nm,nm->n", d, d)
+
+    better = ~(misfit(start) <= misfit(hang))  # NaN starts too
+    return np.where(better[:, None], hang, start)
 
 
 def _evaluate(lay, ax, ay, px, py, l0, kk, law=None):
@@ -289,6 +310,8 @@ def solve_equilibrium(
         return _solve_heavy(lay, l0, EA, w, cable_weight_N_per_mm, P0, tol_N, max_iter)
     if P0 is None:
         start = trilateration(lay.anchors_mm, l0 * (1.0 + START_STRAIN))
+        if _nearly_collinear(lay.anchors_mm):
+            start = _hanging_start(lay.anchors_mm, l0 * (1.0 + START_STRAIN), start)
     else:
         start = np.asarray(P0, dtype=np.float64)
         if start.shape == (2,):
