@@ -44,7 +44,8 @@ MECHANISM_KEYS = ("anchors_mm", "mass_kg", "cable_EA_N", "pretension_N")
 #: Design values a file may leave out, with their defaults (fixed exit points, linear drives).
 MECHANISM_OPTIONAL = {"pulley_radius_mm": 0.0, "drive_type": "linear", "drum_radius_mm": 0.0,
                       "tension_min_N": 0.0, "tension_max_N": float("inf"),
-                      "workspace_box_mm": None}
+                      "workspace_box_mm": None, "attachments_mm": None,
+                      "inertia_kg_mm2": None}
 DRIVE_TYPES = ("linear", "winch")
 
 
@@ -123,6 +124,14 @@ class Mechanism:
     workspace_box_mm : (xmin, xmax, ymin, ymax), the region where targets, calibration points
         and training paths are drawn; default None: the exit points' bounding box (a suspended
         rig, whose exits lie on one beam, must give it).
+    attachments_mm : (m, 2) attachment points b_i of a 3-DOF platform (platform frame, mm; the
+        centre of mass at its origin): the pose is then (x mm, y mm, phi rad)
+        (:mod:`cdpm_env.model.platform`). None (default) is the point mass, and so are
+        attachments that are all zero (coincident at the centre, the point mass's case): they
+        are stored as None, so every 2-DOF result is unchanged.
+    inertia_kg_mm2 : the platform's moment of inertia about its centre of mass (pymunk rig);
+        default None: ``mass_kg * mean |b_i|^2 / 3``, a uniform rectangular plate whose corners
+        are the attachment points.
     """
 
     anchors_mm: np.ndarray
@@ -135,6 +144,8 @@ class Mechanism:
     tension_min_N: float = 0.0
     tension_max_N: float = float("inf")
     workspace_box_mm: tuple | None = None
+    attachments_mm: np.ndarray | None = None
+    inertia_kg_mm2: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "anchors_mm", validate_anchors(self.anchors_mm))
@@ -174,6 +185,26 @@ class Mechanism:
                 raise ValueError("workspace_box_mm is needed when the exit points' bounding box "
                                  f"is flat (exits from {lo.tolist()} to {hi.tolist()})")
         object.__setattr__(self, "workspace_box_mm", box)
+        B = None
+        if self.attachments_mm is not None:
+            from cdpm_env.model.platform import validate_attachments
+
+            try:
+                B = np.array(self.attachments_mm, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError("attachments_mm must be an (m, 2) array of numbers") from None
+            B = validate_attachments(B, self.m).copy()
+            if not np.any(B):
+                B = None  # coincident at the centre: the point mass
+            else:
+                B.setflags(write=False)
+        object.__setattr__(self, "attachments_mm", B)
+        inertia = self.inertia_kg_mm2
+        if inertia is not None:
+            inertia = number(inertia, "inertia_kg_mm2", gt=0.0)
+        elif B is not None:
+            inertia = self.mass_kg * float(np.mean(np.sum(B * B, axis=1))) / 3.0
+        object.__setattr__(self, "inertia_kg_mm2", inertia)
 
     @property
     def drum_circumference_mm(self) -> float:
@@ -188,6 +219,16 @@ class Mechanism:
             return self.anchors_mm.min(axis=0), self.anchors_mm.max(axis=0)
         x0, x1, y0, y1 = self.workspace_box_mm
         return np.array([x0, y0]), np.array([x1, y1])
+
+    @property
+    def is_platform(self) -> bool:
+        """True for a 3-DOF platform (``attachments_mm`` given and not all zero)."""
+        return self.attachments_mm is not None
+
+    @property
+    def pose_dim(self) -> int:
+        """2 (x, y mm) for the point mass, 3 (x mm, y mm, phi rad) for a platform."""
+        return 3 if self.is_platform else 2
 
     @property
     def m(self) -> int:
@@ -210,12 +251,17 @@ class Mechanism:
         from cdpm_env.model.kinematics import inverse_kinematics
 
         pts = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        if self.is_platform:
+            from cdpm_env.model.platform import inverse_kinematics as platform_ik
+
+            return self.command_from_geometric(platform_ik(self.anchors_mm, pts, self.attachments_mm))
         return self.command_from_geometric(inverse_kinematics(self.anchors_mm, pts))
 
     @property
     def home_command_mm(self) -> np.ndarray:
-        """The nominal command of the home pose, the frame centre (0, 0), ``(m,)``."""
-        return self.nominal_command(np.zeros((1, 2)))[0]
+        """The nominal command of the home pose, the frame centre (0, 0) (and phi = 0 for a
+        platform), ``(m,)``."""
+        return self.nominal_command(np.zeros((1, self.pose_dim)))[0]
 
     def geometric_from_command(self, commands_mm: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`command_from_geometric`."""
@@ -240,8 +286,13 @@ class Mechanism:
             "pretension_N": self.pretension_N,
         }
         for k, default in MECHANISM_OPTIONAL.items():
-            if getattr(self, k) != default:
-                v = getattr(self, k)
+            v = getattr(self, k)
+            if k == "inertia_kg_mm2":
+                if v is not None:
+                    out[k] = v
+            elif isinstance(v, np.ndarray):
+                out[k] = v.tolist()
+            elif v != default:
                 out[k] = list(v) if isinstance(v, tuple) else v
         return out
 

@@ -214,8 +214,25 @@ def mechanism_feasible(mechanism, points_mm, margin_mm: float = 0.0, anchors_mm=
     limits (``anchors_mm`` / ``mass_kg`` replace the nominal ones, e.g. a rig's true ones)."""
     a = mechanism.anchors_mm if anchors_mm is None else anchors_mm
     mass = mechanism.mass_kg if mass_kg is None else mass_kg
+    if getattr(mechanism, "attachments_mm", None) is not None:
+        return platform_feasible(a, points_mm, mechanism.attachments_mm, mass,
+                                 mechanism.tension_min_N, mechanism.tension_max_N, margin_mm)
     return feasible_with_margin(a, points_mm, mass, mechanism.tension_min_N,
                                 mechanism.tension_max_N, margin_mm)
+
+
+def platform_feasible(anchors_mm, poses, attachments_mm, mass_kg: float, T_min_N, T_max_N,
+                      margin_mm: float = 0.0) -> np.ndarray:
+    """(n,) bool: the platform poses ``(n, 3)`` are wrench-feasible, and so are the poses with
+    the same phi at ``margin_mm`` around each (the ring of :class:`PointMassWorkspace`)."""
+    X = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    margin = max(float(margin_mm), 0.0)
+    if margin > 0:
+        ang = 2.0 * np.pi * np.arange(RING_DIRECTIONS) / RING_DIRECTIONS
+        ring = np.column_stack([margin * np.cos(ang), margin * np.sin(ang), np.zeros_like(ang)])
+        X = np.concatenate([X[:, None, :], X[:, None, :] + ring[None]], axis=1).reshape(-1, 3)
+    ok = wrench_feasible(anchors_mm, X, mass_kg, T_min_N, T_max_N, attachments_mm).feasible
+    return ok.reshape(-1, RING_DIRECTIONS + 1).all(axis=1) if margin > 0 else ok
 
 
 def describe_limits(mechanism) -> str:

@@ -167,6 +167,9 @@ class Rig:
         if dynamic_mode not in DYNAMIC_MODES:
             raise ValueError(f"dynamic_mode must be one of {DYNAMIC_MODES}, got {dynamic_mode!r}")
         self.scenario: Scenario = load_scenario(scenario)
+        if self.scenario.mechanism.is_platform:
+            raise ValueError("a scenario with [mechanism] attachments_mm is a 3-DOF platform: "
+                             "use cdpm_env.sim.platform_rig.PlatformRig (or make_rig)")
         self.fidelity = fidelity
         self.on_fault = on_fault
         self.control_period_s = number(control_period_s, "control_period_s", gt=0.0)

@@ -1,0 +1,112 @@
+"""Issue #16, item 4: ``[mechanism] attachments_mm`` makes the pose (x, y, phi): the scenario key,
+the Rig with pose targets (quasi-static and pymunk) and the point mass as the case B = 0."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cdpm_env.model.mechanism import GRAVITY_M_S2
+from cdpm_env.sim.platform_rig import PlatformRig, PlatformRigResult, make_rig
+from cdpm_env.sim.rig import Rig, RigFault
+from cdpm_env.sim.scenario import load_scenario, simulation
+from cdpm_env.task.targets import line_p2p3
+
+B = [[-50.0, 30.0], [50.0, 30.0], [50.0, -30.0], [-50.0, -30.0]]  # a 100 x 60 mm plate
+PLATE = load_scenario("li2023_rigid").with_changes(mechanism={"attachments_mm": B}, name="plate")
+POSES = np.array([[0.0, 0.0, 0.0], [100.0, -50.0, 0.05], [-200.0, 200.0, -0.1], [250.0, 300.0, 0.0]])
+
+
+def test_a_platform_scenario_gives_a_platform_rig_whose_poses_balance_force_and_moment():
+    """The rest pose of every command, with the balance recomputed cable by cable from the true
+    exits, stiffness and free lengths, moments by explicit cross products (N, N mm)."""
+    rig = make_rig(PLATE, truth_seed=1)
+    assert isinstance(rig, PlatformRig) and isinstance(rig, Rig) and rig.mechanism.pose_dim == 3
+    with pytest.raises(ValueError, match="use cdpm_env.sim.platform_rig.PlatformRig"):
+        Rig(PLATE, truth_seed=1)
+    res = rig.execute(rig.mechanism.nominal_command(POSES))
+    assert isinstance(res, PlatformRigResult) and res.ok.all()
+    np.testing.assert_array_equal(res.position_mm, res.pose[:, :2])
+    with simulation():
+        a, EA, mass = rig.truth.anchors_mm, rig.truth.EA_N, rig.truth.mass_kg
+    for k, (x, y, phi) in enumerate(res.pose):
+        R = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
+        F = np.array([0.0, -mass * GRAVITY_M_S2])
+        M = 0.0
+        for i in range(4):
+            r = R @ np.array(B[i])
+            L = a[i] - (np.array([x, y]) + r)
+            lam = np.linalg.norm(L)
+            T = EA[i] / res.free_length_mm[k, i] * max(0.0, lam - res.free_length_mm[k, i])
+            assert T == pytest.approx(res.tensions_N[k, i], rel=1e-9, abs=1e-9)
+            F += T * L / lam
+            M += r[0] * T * L[1] / lam - r[1] * T * L[0] / lam
+        assert np.abs(F).max() < 1e-8 and abs(M) < 1e-6
+    # the geometric errors move the plate by millimetres and tilt it (the pose differs)
+    assert 0.1 < np.abs(res.pose[:, :2] - POSES[:, :2]).max() < 20.0
+    assert np.abs(res.pose[:, 2] - POSES[:, 2]).max() > 1e-4
+
+
+def test_the_pymunk_platform_settles_onto_the_quasi_static_pose():
+    pytest.importorskip("pymunk")
+    q, d = PlatformRig(PLATE, truth_seed=2), PlatformRig(PLATE, truth_seed=2, fidelity="dynamic")
+    c = q.mechanism.nominal_command(POSES)
+    a, b = q.execute(c), d.execute(c)
+    assert b.ok.all()
+    assert np.abs(a.pose[:, :2] - b.pose[:, :2]).max() < 0.01
+    assert np.degrees(np.abs(a.pose[:, 2] - b.pose[:, 2])).max() < 0.01
+
+
+def test_the_camera_measures_the_pose_with_documented_noise():
+    rig = PlatformRig(PLATE, truth_seed=3, noise_seed=9)
+    c = rig.mechanism.nominal_command(np.zeros((4000, 3)))
+    res = rig.execute(c)
+    e = res.measured_pose - res.pose
+    r_b = np.sqrt(np.mean(np.sum(np.array(B) ** 2, axis=1)))  # 58.3 mm
+    np.testing.assert_allclose(e.std(axis=0), [0.16, 0.16, 0.16 / r_b], rtol=0.05)
+    assert rig.measurements == 4000
+
+
+def test_coincident_attachments_are_the_point_mass_bit_for_bit():
+    """B = 0 is stored as no attachments: the rig is the point mass's, every output identical."""
+    zero = load_scenario("li2023").with_changes(mechanism={"attachments_mm": [[0.0, 0.0]] * 4})
+    assert zero.mechanism.attachments_mm is None and "attachments_mm" not in zero.to_mapping()
+    r0, r1 = Rig("li2023", truth_seed=4), make_rig(zero, truth_seed=4)
+    assert type(r1) is Rig
+    c = r0.mechanism.nominal_command(line_p2p3())
+    np.testing.assert_array_equal(c, r1.mechanism.nominal_command(line_p2p3()))
+    a, b = r0.execute(c), r1.execute(c)
+    for f in ("position_mm", "measured_mm", "tensions_N", "free_length_mm"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+
+
+@pytest.mark.parametrize("value, match", [
+    ([[0.0, 0.0]] * 3, r"attachments_mm must have shape \(4, 2\)"),
+    ([[0.0, 0.0], [1.0, np.nan], [0.0, 0.0], [0.0, 0.0]], "attachments_mm row 2 is not finite"),
+    ("abc", "attachments_mm must be an"),
+])
+def test_bad_attachments_are_refused_naming_the_field(value, match):
+    with pytest.raises(ValueError, match=match):
+        load_scenario("li2023").with_changes(mechanism={"attachments_mm": value})
+
+
+def test_unmodelled_effects_are_refused_for_a_platform_naming_the_key():
+    s = load_scenario("li2023").with_changes(mechanism={"attachments_mm": B})
+    with pytest.raises(ValueError, match=r"\[truth\] pulley_radius_mm must be 0 for a platform"):
+        PlatformRig(s, truth_seed=0)
+
+
+def test_a_platform_outside_the_workspace_is_a_fault():
+    """2 m longer cables drop the plate below the frame onto its top cables; with T_min = 2 N
+    no tensions hold it there (all four cables would pull up with >= 2 N on a 0.3 kg plate)."""
+    taut = PLATE.with_changes(mechanism={"tension_min_N": 2.0})
+    rig = PlatformRig(taut, truth_seed=0)
+    c = rig.mechanism.nominal_command(POSES[:2])
+    c[1] += 2000.0
+    res = rig.execute(c)
+    assert res.ok.tolist() == [True, False]
+    assert "row 2: the platform is outside the wrench-feasible workspace" in res.messages[1]
+    strict = PlatformRig(taut, truth_seed=0, on_fault="raise")
+    with pytest.raises(RigFault, match="row 2"):
+        strict.execute(c)
+    assert strict.measurements == 0
