@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.model.mechanism import GRAVITY_M_S2
 from cdpm_env.sim.platform_rig import PlatformRig, PlatformRigResult, make_rig
 from cdpm_env.sim.rig import Rig, RigFault
@@ -110,3 +111,65 @@ def test_a_platform_outside_the_workspace_is_a_fault():
     with pytest.raises(RigFault, match="row 2"):
         strict.execute(c)
     assert strict.measurements == 0
+
+
+# -- the env with pose targets -------------------------------------------------------------------
+def _run(env, seed=0):
+    obs, _ = env.reset(seed=seed)
+    out, done = [(obs, None, None)], False
+    while not done:
+        obs, r, term, trunc, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        out.append((obs, r, info))
+        done = term or trunc
+    return out
+
+
+@pytest.mark.parametrize("fidelity", ["quasi_static", "dynamic"])
+def test_the_platform_env_walks_pose_targets_with_orientation_in_obs_and_reward(fidelity):
+    if fidelity == "dynamic":
+        pytest.importorskip("pymunk")
+    from cdpm_env.envs.platform import PlatformCompensationEnv
+
+    env = PlatformCompensationEnv(PLATE, "line", rig_seed=0, fidelity=fidelity)
+    assert env.targets_mm.shape == (50, 3) and np.all(env.targets_mm[:, 2] == 0.0)
+    assert env.observation_space.shape == ((20,) if fidelity == "dynamic" else (18,))
+    r_b = np.sqrt(np.mean(np.sum(np.array(B) ** 2, axis=1)))
+    steps = _run(env)
+    for obs, r, info in steps:
+        assert env.observation_space.contains(obs)
+        if info is None:
+            continue
+        e = info["measured_pose"] - info["target_pose"]
+        assert info["pose_error_mm"] == pytest.approx(np.hypot(*e[:2]) + r_b * abs(e[2]), rel=1e-12)
+        assert r == -info["pose_error_mm"] and info["ok"]
+        np.testing.assert_array_equal(info["pose"][:2], info["position_mm"])
+    last_obs, _, last = steps[-1]
+    m = 4
+    assert last_obs[8 + 2 * m] == np.float32(np.tanh(last["phi_error_rad"] / (np.pi / 180)))
+    # the geometric errors tilt the plate: the orientation error is seen, degrees not radians
+    assert np.abs([s[2]["true_phi_error_rad"] for s in steps[1:]]).max() > np.radians(0.1)
+
+
+def test_the_platform_env_refuses_bad_poses_naming_the_row():
+    from cdpm_env.envs.platform import PlatformCompensationEnv
+
+    env = PlatformCompensationEnv(PLATE, "line", rig_seed=0)
+    with pytest.raises(ValueError, match=r"trajectory row 2 is not finite \(phi\)"):
+        env.set_trajectory([[0.0, 0.0, 0.0], [0.0, 0.0, np.nan]])
+    with pytest.raises(ValueError, match=r"must have shape \(n, 3\)"):
+        env.set_trajectory([[0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"trajectory row 1 .* wrench-feasible workspace"):
+        env.set_trajectory([[0.0, 1040.0, 0.0]])  # the plate's top corners above the exits' line
+    with pytest.raises(ValueError, match="use cdpm_env.envs.platform.PlatformCompensationEnv"):
+        CompensationEnv(PLATE)
+
+
+def test_the_point_mass_env_with_zero_attachments_is_unchanged_bit_for_bit():
+    zero = load_scenario("li2023").with_changes(mechanism={"attachments_mm": [[0.0, 0.0]] * 4})
+    a = _run(CompensationEnv("li2023", "line", rig_seed=3))
+    b = _run(CompensationEnv(zero, "line", rig_seed=3))
+    for (oa, ra, ia), (ob, rb, ib) in zip(a, b):
+        np.testing.assert_array_equal(oa, ob)
+        assert ra == rb
+        if ia is not None:
+            np.testing.assert_array_equal(ia["position_mm"], ib["position_mm"])

@@ -242,6 +242,9 @@ class CompensationEnv(gym.Env):
             raise ValueError(f"rig_seed must be None or an int >= 0, got {rig_seed!r}")
         self.scenario = load_scenario(scenario)
         self.mechanism = self.scenario.mechanism
+        if self.mechanism.is_platform and type(self) is CompensationEnv:
+            raise ValueError("a scenario with [mechanism] attachments_mm is a 3-DOF platform: "
+                             "use cdpm_env.envs.platform.PlatformCompensationEnv")
         self.trajectory = trajectory
         self.static_seed = static_seed
         self.render_mode = render_mode
