@@ -151,7 +151,7 @@ def _inside_hull(anchors: np.ndarray, P: np.ndarray) -> np.ndarray:
 
 _EPS = float(np.finfo(np.float64).eps)
 #: rms residual, relative to the mean length, above which a row inside the hull is re-solved
-RETRY_RESIDUAL = 1e-4
+RETRY_RESIDUAL = 1e-2
 
 
 def _fk_terms(ax, ay, Px, Py, lengths):
