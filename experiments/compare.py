@@ -266,6 +266,7 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
 def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, progress: bool,
                 plots: bool) -> dict:
     from experiments.paper import paper_section
+    from experiments.workspace_plot import workspace_section
     from experiments.report import write_all
 
     # the task function and class by their importable name, not as __main__.* (python -m):
@@ -310,7 +311,7 @@ def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, prog
                n_cached=n_cached[0], wall_s=round(time.perf_counter() - t0, 3),
                source_hash=source_hash())
     return write_all(records, out_dir, config=cfg, benchmark=bench, plots=plots,
-                     sections=[paper_section])
+                     sections=[paper_section, workspace_section])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -213,3 +213,13 @@ def test_property_shapes_and_batching(n, m, seed):
     assert Pf.shape == (n, 2)
     np.testing.assert_allclose(Pf, P, rtol=0, atol=1e-9)
     np.testing.assert_allclose(forward_kinematics(a, L[k])[0], Pf[k], rtol=0, atol=1e-10)
+
+
+def test_fk_of_two_exits_returns_the_hanging_intersection():
+    """Two exits not exactly level: the circles meet twice, above and below the exits' line,
+    both with a 0 mm residual; FK returns the lower one (where a suspended mass hangs)."""
+    a = np.array([[-752.1, 1051.3], [748.4, 1049.2]])
+    P = np.array([[-208.0, 208.0], [0.0, 0.0], [150.0, -300.0], [600.0, 900.0]])
+    res = forward_kinematics(a, inverse_kinematics(a, P), flags=True)
+    np.testing.assert_allclose(res.position_mm, P, atol=1e-6)
+    assert not res.inside.any()

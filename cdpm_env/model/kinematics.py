@@ -207,7 +207,8 @@ def solve_forward_kinematics(
     the linear trilateration (exact for consistent lengths, m >= 3 non-collinear exits) and from
     the hanging start, the centroid lowered by the row's mean length (a suspended rig's pose,
     below its exits; with two exits the lower of the two circle intersections), and the best
-    (the lowest residual, by more than 1e-9 mm) is kept; a row inside the hull whose rms residual is below
+    (the lowest residual, by more than 1e-9 mm; of equal ones the lowest y, where a suspended
+    end-effector hangs: two exits' circles meet twice) is kept; a row inside the hull whose rms residual is below
     ``RETRY_RESIDUAL`` times its mean length is not re-solved.
     Each step solves ``(H + lam tr(H)/2 I) dP = sum_i r_i u_i`` with the exact Hessian H (so the
     convergence is quadratic also when a redundant mechanism's lengths do not meet in one point),
@@ -258,8 +259,14 @@ def _keep_better(res: ForwardKinematicsResult, rows: np.ndarray, alt: ForwardKin
                  ) -> ForwardKinematicsResult:
     """``res`` with rows ``rows`` replaced where ``alt`` (their solution from another start) is
     better: a lower cost (a "converged" row of a large residual is a stationary point that is
-    not the minimum, e.g. a two-cable rig's start on the line of its exits)."""
-    better = alt.residual_mm < res.residual_mm[rows] * (1 - 1e-9) - 1e-9
+    not the minimum, e.g. a two-cable rig's start on the line of its exits), or as low a cost
+    and a lower y."""
+    first = res.residual_mm[rows]
+    tie = np.abs(alt.residual_mm - first) <= 1e-9 * first + 1e-9
+    # equal fits (two exits: the two intersections of the circles; exits on a beam: the mirror
+    # images about it): the lower pose, where a suspended end-effector hangs under gravity
+    better = (alt.residual_mm < first * (1 - 1e-9) - 1e-9) | (
+        tie & (alt.position_mm[:, 1] < res.position_mm[rows, 1] - 1e-9))
     pick = rows[better]
     out = [np.array(x, copy=True) for x in (res.position_mm, res.residual_mm, res.converged,
                                             res.inside)]

@@ -80,7 +80,7 @@ def cone_test(W: np.ndarray, q: np.ndarray, t_min=0.0) -> WorkspaceResult:
     down = valid & np.all(reach <= tol, axis=2) & (qn > qtol)
     gram = np.linalg.det(np.einsum("nim,njm->nij", W, W))
     col = np.einsum("nim,nim->nm", W, W)
-    singular = gram <= 1e-12 * np.prod(np.sort(col, axis=1)[:, -d:], axis=1)
+    singular = ~(gram > 1e-12 * np.prod(np.sort(col, axis=1)[:, -d:], axis=1))  # NaN: singular
     feasible = ~np.any(up | down, axis=1) & ~singular
     return WorkspaceResult(feasible, np.full(n, np.nan), singular)
 
@@ -117,7 +117,7 @@ def zonotope_test(W: np.ndarray, q: np.ndarray, t_min, t_max) -> WorkspaceResult
     slack = np.where(valid, radius - offset, np.inf)
     gram = np.linalg.det(np.einsum("nim,njm->nij", W, W))
     col = np.einsum("nim,nim->nm", W, W)  # squared column norms
-    singular = gram <= 1e-12 * np.prod(np.sort(col, axis=1)[:, -d:], axis=1)
+    singular = ~(gram > 1e-12 * np.prod(np.sort(col, axis=1)[:, -d:], axis=1))  # NaN: singular
     margin = np.min(slack, axis=1)
     feasible = (margin >= -_REL_TOL * np.maximum(1.0, np.max(radius, axis=1))) & ~singular
     return WorkspaceResult(feasible, np.where(singular, -np.inf, margin), singular)
@@ -133,18 +133,20 @@ def wrench_feasible(anchors_mm, points_mm, mass_kg: float, T_min_N, T_max_N,
     ``(m,)`` N, 0 <= T_min <= T_max; T_max may be inf for every cable (the cone test).
     """
     weight = mass_kg * GRAVITY_M_S2
-    if attachments_mm is None:
-        W = np.swapaxes(point_jacobian(anchors_mm, points_mm), 1, 2)
-        need = np.array([0.0, weight])
-    else:
-        from cdpm_env.model.platform import wrench_matrix
+    with np.errstate(invalid="ignore", divide="ignore"):  # a pose on an exit: NaN, singular
+        if attachments_mm is None:
+            W = np.swapaxes(point_jacobian(anchors_mm, points_mm), 1, 2)
+            need = np.array([0.0, weight])
+        else:
+            from cdpm_env.model.platform import wrench_matrix
 
-        W = wrench_matrix(anchors_mm, points_mm, attachments_mm)
-        need = np.array([0.0, weight, 0.0])
+            W = wrench_matrix(anchors_mm, points_mm, attachments_mm)
+            need = np.array([0.0, weight, 0.0])
     hi = np.broadcast_to(np.asarray(T_max_N, dtype=np.float64), (W.shape[2],))
-    if np.all(hi == np.inf):
-        return cone_test(W, need, T_min_N)
-    res = zonotope_test(W, need, T_min_N, T_max_N)
+    with np.errstate(invalid="ignore"):
+        if np.all(hi == np.inf):
+            return cone_test(W, need, T_min_N)
+        res = zonotope_test(W, need, T_min_N, T_max_N)
     if attachments_mm is not None:
         res = WorkspaceResult(res.feasible, np.full(res.feasible.shape, np.nan), res.singular)
     return res
