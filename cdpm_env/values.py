@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 
-
 #: standard gravity (the world frame's -y), m/s^2
 GRAVITY_M_S2 = 9.81
 

@@ -266,8 +266,8 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
 def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, progress: bool,
                 plots: bool) -> dict:
     from experiments.paper import paper_section
-    from experiments.workspace_plot import workspace_section
     from experiments.report import write_all
+    from experiments.workspace_plot import workspace_section
 
     # the task function and class by their importable name, not as __main__.* (python -m):
     # workers (spawned processes, remote Dask workers) import them from experiments.compare

@@ -83,8 +83,8 @@ def workspace_section(records: Sequence[Mapping], out_dir, *, plots: bool = True
     if not names:
         return ""
     lines = ["## Wrench-feasible workspace", "",
-             "Poses where tensions within the scenario's limits hold the end-effector against "
-             "gravity (cdpm_env.model.workspace; docs/planar.md); shaded in the plot.", "",
+             ("Poses where tensions within the scenario's limits hold the end-effector against "
+              "gravity (cdpm_env.model.workspace; docs/planar.md); shaded in the plot."), "",
              "| scenario | cables | tension limits N | feasible share of the workspace box |",
              "|---|---|---|---|"]
     for n in names:

@@ -6,7 +6,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cdpm_env.model.kinematics import (
-    ForwardKinematicsError,
     error_jacobian,
     exit_point_jacobian,
     forward_kinematics,

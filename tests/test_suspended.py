@@ -27,7 +27,7 @@ def test_two_cable_symmetric_equilibrium_against_the_hand_balance():
     s, h = 750.0, 1050.0
     a = np.array([[-s, h], [s, h]])
     for l0 in (1100.0, 1300.0, 1700.0):
-        def balance(y):
+        def balance(y, l0=l0):
             L = np.hypot(s, h - y)
             return 2 * EA / l0 * (L - l0) * (h - y) / L - MASS * GRAVITY_M_S2
 

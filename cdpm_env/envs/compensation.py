@@ -154,8 +154,8 @@ class CompensationEnv(gym.Env):
     ## Episode End
 
     - Termination: after the last target (``terminated=True``); or at a **fault**: the rig
-      cannot execute the command (every cable slack, the end-effector outside the frame, no
-      equilibrium, or, dynamic, not at rest within ``settle_max_s`` = 2.0 s), or the command
+      cannot execute the command (every cable slack, the end-effector outside the
+      wrench-feasible workspace, no equilibrium, or, dynamic, not at rest within ``settle_max_s`` = 2.0 s), or the command
       would make a drive or free cable length <= 0 (then it is not executed and the step takes
       no measurement). A fault sets ``info["ok"] = False`` and ``info["fault"]``, a message in
       the episode's terms: ``"target 12: the end-effector did not come to rest within 2.0 s"``
@@ -190,8 +190,8 @@ class CompensationEnv(gym.Env):
     - ``trajectory="line"``: one of ``"line"`` (ISO 9283 P2P3, 50 points), ``"circle"`` (51),
       ``"static"``, ``"workspace"`` (50 seeded points, ``static_seed``), ``"random"`` (a new line,
       arc or spline of 50 points per episode, :mod:`cdpm_env.task.families`), or an ``(n, 2)``
-      array in mm. A target outside the workspace (1 mm inside the exit points' convex hull)
-      raises ``ValueError`` naming the row.
+      array in mm. A target outside the workspace (1 mm inside the wrench-feasible workspace, and
+      in the workspace box) raises ``ValueError`` naming the row.
     - ``max_correction_mm=15.0``: the correction of an action of 1, finite and > 0.
     - ``render_mode=None``: ``None`` or ``"rgb_array"``.
     - ``rig_seed=None``: see Starting State.

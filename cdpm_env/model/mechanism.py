@@ -23,6 +23,7 @@ import numpy as np
 from cdpm_env import validation
 from cdpm_env.values import GRAVITY_M_S2, number
 
+
 def check_table_keys(where: str, table: Any, keys: tuple[str, ...]) -> None:
     """Raise ``ValueError`` naming the table unless ``table`` is a mapping with exactly ``keys``."""
     if not isinstance(table, Mapping):

@@ -36,7 +36,15 @@ from cdpm_env import validation
 from cdpm_env.model.friction import PlayState, play_operator
 from cdpm_env.model.platform_statics import PlatformStatics
 from cdpm_env.model.workspace import describe_limits, platform_feasible
-from cdpm_env.sim.rig import FIDELITIES, Rig, RigFault, RigResult, _identity, _in_simulation, _seed_sequences
+from cdpm_env.sim.rig import (
+    FIDELITIES,
+    Rig,
+    RigFault,
+    RigResult,
+    _identity,
+    _in_simulation,
+    _seed_sequences,
+)
 from cdpm_env.sim.scenario import draw_truth, load_scenario
 from cdpm_env.values import number
 

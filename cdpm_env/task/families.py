@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+
 from cdpm_env.model.workspace import PointMassWorkspace
 from cdpm_env.task.targets import LI2023_ANCHORS_MM
 
