@@ -155,11 +155,12 @@ class CompensationEnv(gym.Env):
 
     - Termination: after the last target (``terminated=True``); or at a **fault**: the rig
       cannot execute the command (every cable slack, the end-effector outside the
-      wrench-feasible workspace, no equilibrium, or, dynamic, not at rest within ``settle_max_s`` = 2.0 s), or the command
-      would make a drive or free cable length <= 0 (then it is not executed and the step takes
-      no measurement). A fault sets ``info["ok"] = False`` and ``info["fault"]``, a message in
-      the episode's terms: ``"target 12: the end-effector did not come to rest within 2.0 s"``
-      (targets are numbered from 1).
+      wrench-feasible workspace, no equilibrium, or, dynamic, not at rest within
+      ``settle_max_s`` = 2.0 s), or the command would make a drive or free cable length <= 0
+      (then it is not executed and the step takes no measurement). A fault sets
+      ``info["ok"] = False`` and ``info["fault"]``, a message in the episode's terms:
+      ``"target 12: the end-effector did not come to rest within 2.0 s"`` (targets are numbered
+      from 1).
     - Truncation: the registered ids wrap the env in a ``TimeLimit`` of the episode's number of
       targets, which truncates together with the last target's termination.
     - ``step`` after the end, or before the first ``reset``, raises ``RuntimeError``.

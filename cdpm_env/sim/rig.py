@@ -19,10 +19,11 @@ Faults. Commands that are not finite, not positive or not of shape (n, m) raise 
 naming the shape or the row. Commands that are valid numbers but physically unreachable are
 *reported* by default: a row whose equilibrium lies outside the wrench-feasible workspace (no
 tensions within the ``[mechanism]`` limits hold the end-effector there against gravity, with the
-true exit points and mass: :mod:`cdpm_env.model.workspace`), whose cables are all slack, or whose equilibrium did not converge has
-``ok = False`` and a message naming the row in ``messages[row]``; its ``position_mm`` is the
-solver's last (finite) estimate, never NaN, but not to be trusted. ``Rig(..., on_fault="raise")``
-raises :class:`RigFault` naming the first bad row instead, before the rig's state changes.
+true exit points and mass: :mod:`cdpm_env.model.workspace`), whose cables are all slack, or
+whose equilibrium did not converge has ``ok = False`` and a message naming the row in
+``messages[row]``; its ``position_mm`` is the solver's last (finite) estimate, never NaN, but not
+to be trusted. ``Rig(..., on_fault="raise")`` raises :class:`RigFault` naming the first bad row
+instead, before the rig's state changes.
 """
 
 from __future__ import annotations
