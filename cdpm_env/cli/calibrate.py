@@ -1,19 +1,30 @@
 """``python -m cdpm_env.calibrate rig.toml measured.csv --out identified.toml``
 
-Identify the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`;
-logs of more than 5,000 rows: :func:`cdpm_env.identify.streaming.identify`, linear in the rows,
-with a progress bar) of a real (or simulated) rig from measured positions. ``rig.toml`` describes the nominal mechanism,
-``measured.csv`` the commands in execution order (from the home pose, as after a reset) and the
-measured positions (formats: :mod:`cdpm_env.cli.rigfiles`, ``docs/beyond_paper.md``). The output TOML
-holds ``[mechanism]`` as given, ``[identified]``, ``[uncertainty]`` (standard deviations) and
-``[identifiability]`` and ``[selfcheck]``. Bad input: a message naming the file, line and column
-on stderr, exit code 2, nothing written.
+Identify the elastostatic model of a real (or simulated) rig from measured positions, by the
+pipeline of ``best`` (:func:`cdpm_env.identify.pipeline.calibrate_elastostatic`): model
+selection by BIC over the nested candidates (the ``--fit`` groups, + series compliances, + drive
+scales) and the 5-fold held-out chi-square check of the selected model; logs longer than
+:data:`cdpm_env.identify.pipeline.SELECTION_ROWS` rows are selected and checked on their first
+rows, then refined on every row in time and memory linear in the rows, with a progress bar.
+``--no-model-selection`` fits the ``--fit`` groups alone (no held-out check).
+``rig.toml`` describes the nominal mechanism, ``measured.csv`` the commands in execution order
+(from the home pose, as after a reset) and the measured positions (formats:
+:mod:`cdpm_env.cli.rigfiles`, ``docs/beyond_paper.md``). The output TOML holds ``[mechanism]``
+as given, ``[identified]`` (with the selected model's drive scales and series compliances),
+``[uncertainty]`` (standard deviations), ``[identifiability]``, ``[selfcheck]`` and
+``[model_selection]`` (the selected fit, the BIC of every candidate, the held-out ``check``).
+Bad input: a message naming the file, line and column on stderr, exit code 2, nothing written.
 
 Every identification ends with the self-check of :mod:`cdpm_env.identify.selfcheck`
 (convergence, the chi-square test of the residuals against the camera noise, parameter
 plausibility, conditioning). A failed check: the reason on stderr, exit code 3, nothing written;
 with ``--force`` the file is written anyway, with the failed checks in a header comment and in
 ``[selfcheck]`` (``compensate`` refuses such a model).
+
+A failed held-out check (the model does not predict measurements it was not fitted to within
+the camera noise: an effect it lacks) does not stop ``calibrate``: the model is the best the
+candidates give, and it is written with the failed check in a header comment and in
+``[model_selection.check]``, and printed; ``compensate`` refuses it unless ``--force``.
 """
 
 from __future__ import annotations
@@ -33,8 +44,8 @@ from cdpm_env.cli.rigfiles import (
     run_cli,
 )
 from cdpm_env.identify.elastostatic import DEFAULT_FIT, GROUPS, ParameterMap
+from cdpm_env.identify.pipeline import Calibration, calibrate_elastostatic
 from cdpm_env.identify.selfcheck import SelfCheck, check_elastostatic
-from cdpm_env.identify.streaming import identify
 from cdpm_env.values import cli_type
 
 DEFAULT_NOISE_SIGMA_MM = 0.16
@@ -63,6 +74,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"comma-separated groups from {list(GROUPS)}")
     p.add_argument("--force", action="store_true",
                    help="write the output even if the self-check fails (marked as failed)")
+    p.add_argument("--no-model-selection", action="store_true",
+                   help="fit the --fit groups alone: no model selection, no held-out check")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -93,10 +106,21 @@ def noise_sigma_of(rig, rig_toml, noise_sigma_mm) -> float:
 
 
 def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAULT_FIT,
-                    force: bool = False, progress: bool = False):
+                    force: bool = False, progress: bool = False, model_selection: bool = True):
     """The CLI's work as a function: returns ``(identification, self-check)``; raises
     RigIOError/ValueError on bad input and :class:`SelfCheckFailed` (writing nothing) when the
-    self-check fails, unless ``force``."""
+    self-check fails, unless ``force``. :func:`calibrate_log` also returns the selection."""
+    cal, check = calibrate_log(rig_toml, measured_csv, out, noise_sigma_mm=noise_sigma_mm,
+                               fit=fit, force=force, progress=progress,
+                               model_selection=model_selection)
+    return cal.identification, check
+
+
+def calibrate_log(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAULT_FIT,
+                  force: bool = False, progress: bool = False, model_selection: bool = True
+                  ) -> tuple[Calibration, SelfCheck]:
+    """:func:`calibrate_files` returning the :class:`~cdpm_env.identify.pipeline.Calibration`
+    (identification, selection, held-out check) and the in-sample self-check."""
     rig = read_rig_toml(rig_toml)
     fit = parse_fit(",".join(fit)) if not isinstance(fit, str) else parse_fit(fit)
     sigma = noise_sigma_of(rig, rig_toml, noise_sigma_mm)
@@ -105,9 +129,10 @@ def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEF
     k = ParameterMap.build(rig.mechanism.m, fit).G.shape[1]
     data = read_measured_csv(measured_csv, rig.mechanism, min_rows=(k + 1) // 2)
     try:
-        ident = identify(
+        cal = calibrate_elastostatic(
             rig.mechanism, data.commands_mm, data.measured_mm, fit=fit,
-            noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm, progress=progress,
+            model_selection=model_selection, progress=progress,
+            noise_sigma_mm=sigma, pulley_radius_mm=rig.pulley_radius_mm,
         )
     except np.linalg.LinAlgError as exc:
         raise RigIOError(f"{measured_csv}: the identification failed ({exc}): the data do not "
@@ -116,12 +141,44 @@ def calibrate_files(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEF
     except ValueError as exc:
         raise RigIOError(f"{measured_csv}: the identification failed: "
                          f"{_one_based_rows(str(exc), data)}") from None
+    ident = cal.identification
     predicted = ident.model.predict(data.commands_mm)
     check = check_elastostatic(ident, data.measured_mm, predicted)
     if not check.passed and not force:
         raise SelfCheckFailed(check)
-    atomic_write_text(out, identified_toml_text(rig, ident, check))
-    return ident, check
+    atomic_write_text(out, identified_toml_text(rig, ident, check,
+                                                model_selection=selection_table(cal)))
+    return cal, check
+
+
+def selection_table(cal: Calibration) -> dict | None:
+    """The ``[model_selection]`` table: the pipeline's report (selected fit, every candidate's
+    parameters, chi2 and BIC, the held-out ``check``), the rows the selection and the check ran
+    on (``rows``) and the log's rows (``log_rows``); None without selection."""
+    if cal.selection is None and cal.selection_error is None:
+        return None
+    out = {**cal.report(), "rows": cal.selection_rows, "log_rows": cal.n_rows}
+    if cal.selection is None:
+        out["check"] = {"passed": False, "message": cal.message}
+    return out
+
+
+def selection_lines(cal: Calibration) -> list[str]:
+    """The model selection as printed: one line per candidate (BIC), then the held-out check."""
+    if cal.selection_error is not None:
+        return [cal.message + "; compensate refuses this model unless --force"]
+    if cal.selection is None:
+        return ["model selection: off (--no-model-selection); no held-out check"]
+    chosen = tuple(cal.selection.identification.fit)
+    where = ("" if cal.selection_rows >= cal.n_rows else
+             f" (on the first {cal.selection_rows} of {cal.n_rows} rows)")
+    out = [f"model selection by BIC{where}:"]
+    for fit, k, chi2, bic in cal.selection.candidates:
+        mark = "  <- selected" if tuple(fit) == chosen else ""
+        out.append(f"  {','.join(fit)}: {k} parameters, chi2 {chi2:.1f}, BIC {bic:.1f}{mark}")
+    out.append(cal.check.message + ("" if cal.check.passed else
+                                    "; compensate refuses this model unless --force"))
+    return out
 
 
 def _one_based_rows(message: str, data) -> str:
@@ -136,15 +193,21 @@ def _one_based_rows(message: str, data) -> str:
 
 def main(argv=None) -> int:
     def work(args) -> str:
-        ident, check = calibrate_files(args.rig_toml, args.measured_csv, args.out,
-                                       noise_sigma_mm=args.noise_sigma_mm, fit=args.fit,
-                                       force=args.force, progress=not args.no_progress)
+        cal, check = calibrate_log(args.rig_toml, args.measured_csv, args.out,
+                                   noise_sigma_mm=args.noise_sigma_mm, fit=args.fit,
+                                   force=args.force, progress=not args.no_progress,
+                                   model_selection=not args.no_model_selection)
+        ident = cal.identification
         status = "self-check passed" if check.passed else (
             "SELF-CHECK FAILED, written because of --force: " + check.reason)
-        return (f"identified {len(ident.x)} parameters from {ident.n_measurements} measurements: "
-                f"rms residual {ident.rms_residual_mm:.4f} mm, chi2 p = {check.p_value:.3g}, "
-                f"condition number {ident.condition_number:.3g}, {len(ident.weak)} weak "
-                f"combination(s); {status} -> {args.out}")
+        lines = selection_lines(cal)
+        if not cal.passed:
+            lines[-1] = "MODEL CHECK FAILED: " + lines[-1]
+        return "\n".join([
+            f"identified {len(ident.x)} parameters ({','.join(ident.fit)}) from "
+            f"{ident.n_measurements} measurements: rms residual {ident.rms_residual_mm:.4f} mm, "
+            f"chi2 p = {check.p_value:.3g}, condition number {ident.condition_number:.3g}, "
+            f"{len(ident.weak)} weak combination(s); {status} -> {args.out}", *lines])
 
     return run_cli("calibrate", _parser(), argv, work,
                    extra_errors={SelfCheckFailed: EXIT_SELFCHECK})

@@ -7,10 +7,17 @@ output CSV is ``x_mm,y_mm,c1..cm``. The commands are those of
 :class:`cdpm_env.compensation.elastostatic_layer.ElastostaticCompensation`). Bad input: a message
 naming the file, line and column on stderr, exit code 2, nothing written.
 
-Refused, with exit code 2 and nothing written: a model whose ``[selfcheck]`` failed (written by
-``calibrate --force``) or that says ``converged = false``, a model whose parameters are
-implausible (:func:`cdpm_env.identify.selfcheck.check_model`), and a result with a command
-<= 0 or a cable that the model predicts slack (tension <= 0 at the pose the commands reach); the message names the target's row and line of ``trajectory.csv``.
+The model is the one ``calibrate`` selected: its drive scales and series compliances
+(``[identified] drive_scale``, ``series_compliance_mm_per_N``; 0 when absent) enter the commands.
+
+Refused, with exit code 2 and nothing written: a model whose check failed, i.e. whose
+``[selfcheck]`` failed (written by ``calibrate --force``) or whose held-out
+``[model_selection.check]`` failed, unless ``--force``; a model that says ``converged = false``
+or whose parameters are implausible (:func:`cdpm_env.identify.selfcheck.check_model`), and a
+result with a command <= 0 or a cable that the model predicts slack (tension <= 0 at the pose
+the commands reach); the message names the target's row and line of ``trajectory.csv``.
+With ``--force`` a failed check is recorded: a first line ``# FORCED: ...`` in the commands CSV
+(naming the model file and the failed checks) and a warning on stderr.
 """
 
 from __future__ import annotations
@@ -43,20 +50,44 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"lowest cable tension of the commands, > 0 (default "
                         f"{DEFAULT_MIN_TENSION_N})")
     p.add_argument("--tension-reference", choices=TENSION_REFERENCES, default="calibration")
+    p.add_argument("--force", action="store_true",
+                   help="compensate with a model whose self-check or held-out check failed "
+                        "(recorded in the first line of the commands CSV)")
     return p
 
 
-def check_usable(path, rig) -> None:
-    """Refuse a model that failed its self-check, did not converge or is implausible."""
+def failed_checks(path, rig) -> list[str]:
+    """The failed checks recorded in an identified TOML (empty if none failed): the in-sample
+    ``[selfcheck]`` and the held-out ``[model_selection.check]``."""
     data = rig.data
+    out = []
     sc = data.get("selfcheck")
     if isinstance(sc, dict) and sc.get("passed") is not True:
         failed = sc.get("failed", [])
-        raise RigIOError(f"{path}: this model failed its self-check ({', '.join(map(str, failed))}"
-                         "; written by calibrate --force): refusing to compensate with it")
-    if data["identified"].get("converged") is False:
+        out.append(f"failed its self-check ({', '.join(map(str, failed))}; written by calibrate "
+                   "--force)")
+    sel = data.get("model_selection")
+    held = sel.get("check") if isinstance(sel, dict) else None
+    if isinstance(held, dict) and held.get("passed") is not True:
+        out.append(f"failed its held-out model check ({held.get('message', 'no message')})")
+    if not out and data.get("identified", {}).get("converged") is False and isinstance(sc, dict):
+        out.append("failed its self-check (convergence)")
+    return out
+
+
+def check_usable(path, rig, force: bool = False) -> list[str]:
+    """Refuse a model that failed a check (unless ``force``: then the failures are returned,
+    to be recorded), did not converge or is implausible."""
+    data = rig.data
+    failed = failed_checks(path, rig)
+    if failed and not force:
+        raise RigIOError(f"{path}: this model {' and '.join(failed)}: refusing to compensate "
+                         "with it (--force uses it anyway, recorded in the output)")
+    if data["identified"].get("converged") is False and not (force and isinstance(
+            data.get("selfcheck"), dict)):
         raise RigIOError(f"{path}: [identified] converged = false: the identification did not "
                          "converge; refusing to compensate with it")
+    return failed
 
 
 def check_commands(path, table, model, commands) -> None:
@@ -77,11 +108,19 @@ def check_commands(path, table, model, commands) -> None:
 
 
 def compensate_files(identified_toml, trajectory_csv, out, *, min_tension_N=DEFAULT_MIN_TENSION_N,
-                     tension_reference="calibration"):
+                     tension_reference="calibration", force: bool = False):
     """The CLI's work as a function: returns the commands (n, m)."""
+    return compensate_log(identified_toml, trajectory_csv, out, min_tension_N=min_tension_N,
+                          tension_reference=tension_reference, force=force)[0]
+
+
+def compensate_log(identified_toml, trajectory_csv, out, *,
+                   min_tension_N=DEFAULT_MIN_TENSION_N, tension_reference="calibration",
+                   force: bool = False) -> tuple[np.ndarray, list[str]]:
+    """:func:`compensate_files` that also returns the failed checks that ``force`` overrode."""
     min_tension_N = number(min_tension_N, "min_tension_N", gt=0.0)
     model, rig = read_identified_toml(identified_toml)
-    check_usable(identified_toml, rig)
+    forced = check_usable(identified_toml, rig, force)
     plaus = check_model(model)
     if not plaus.passed:
         raise RigIOError(f"{identified_toml}: implausible identified model: {plaus.message}; "
@@ -104,16 +143,26 @@ def compensate_files(identified_toml, trajectory_csv, out, *, min_tension_N=DEFA
     except np.linalg.LinAlgError as exc:
         raise RigIOError(f"{identified_toml}: the identified model is degenerate ({exc}); "
                          "nothing written") from None
-    write_commands_csv(out, table.values, commands)
-    return commands
+    note = None
+    if forced:
+        note = (f"FORCED: compensated with --force although the model {identified_toml} "
+                f"{' and '.join(forced)}")
+    write_commands_csv(out, table.values, commands, comment=note)
+    return commands, forced
 
 
 def main(argv=None) -> int:
     def work(args) -> str:
-        cmds = compensate_files(args.identified_toml, args.trajectory_csv, args.out,
-                                min_tension_N=args.min_tension_N,
-                                tension_reference=args.tension_reference)
-        return f"{cmds.shape[0]} compensated commands -> {args.out}"
+        cmds, forced = compensate_log(args.identified_toml, args.trajectory_csv, args.out,
+                                      min_tension_N=args.min_tension_N,
+                                      tension_reference=args.tension_reference,
+                                      force=args.force)
+        if forced:
+            print(f"compensate: warning: --force: {args.identified_toml}: "
+                  f"the model {' and '.join(forced)}; recorded in the first line of {args.out}",
+                  file=sys.stderr)
+        return (f"{cmds.shape[0]} compensated commands -> {args.out}"
+                + (" (FORCED: the model failed a check)" if forced else ""))
 
     return run_cli("compensate", _parser(), argv, work)
 

@@ -119,23 +119,31 @@ def write_measured_csv(path, commands_mm, measured_mm) -> None:
     atomic_write_text(path, _csv_text(header, np.hstack([c, y])))
 
 
-def write_commands_csv(path, targets_mm, commands_mm) -> None:
-    """``x_mm,y_mm,c1..cm``."""
+def write_commands_csv(path, targets_mm, commands_mm, comment: str | None = None) -> None:
+    """``x_mm,y_mm,c1..cm``; a ``comment`` (one line) goes first, as ``# comment``."""
     P = np.atleast_2d(np.asarray(targets_mm, dtype=np.float64))
     c = np.atleast_2d(np.asarray(commands_mm, dtype=np.float64))
     header = ["x_mm", "y_mm"] + [f"c{i + 1}" for i in range(c.shape[1])]
-    atomic_write_text(path, _csv_text(header, np.hstack([P, c])))
+    head = "" if comment is None else "# " + " ".join(str(comment).split()) + "\n"
+    atomic_write_text(path, head + _csv_text(header, np.hstack([P, c])))
 
 
 def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification,
-                         check: SelfCheck | None = None) -> str:
+                         check: SelfCheck | None = None, model_selection: dict | None = None
+                         ) -> str:
     """The identified TOML: [mechanism] as given, [identified], [uncertainty],
-    [identifiability] and [selfcheck]. A failed check is also stated in a header comment."""
+    [identifiability], [selfcheck] and [model_selection] (the selected fit, the candidates'
+    BIC table and the held-out ``check`` table). A failed check (either) is also stated in a
+    header comment."""
     mdl = ident.model
     head = "# written by python -m cdpm_env.calibrate (cdpm_env.cli.rigfiles)\n"
     if check is not None and not check.passed:
         head += ("# SELF-CHECK FAILED (written with --force; compensate refuses this model):\n"
                  + "".join(f"#   {c.name}: {c.message}\n" for c in check.failed))
+    held = (model_selection or {}).get("check", {})
+    if held and held.get("passed") is not True:
+        head += ("# MODEL CHECK FAILED (compensate refuses this model unless --force):\n"
+                 f"#   {held.get('message', '')}\n")
     data = {
         "name": rig.name,
         "mechanism": rig.mechanism.to_mapping(),
@@ -164,6 +172,8 @@ def identified_toml_text(rig: RigFile, ident: ElastostaticIdentification,
     }
     if check is not None:
         data["selfcheck"] = check.to_mapping()
+    if model_selection is not None:
+        data["model_selection"] = model_selection
     return head + toml_text(data)
 
 

@@ -8,9 +8,10 @@
    planned order, measuring each (``n_points`` counted measurements, nothing else);
 3. identifies the elastostatic model (:func:`cdpm_env.identify.elastostatic.identify_elastostatic`:
    exit points, zero lengths, EA, friction play of every cable, with the default prior); with
-   ``model_selection=True`` (default) it also fits the wider model with the drive scale errors
-   and keeps the one of least BIC, then runs the held-out chi-square self-check
-   (:func:`cdpm_env.identify.heldout.select_model`). A failed check is reported in
+   ``model_selection=True`` (default) it also fits the wider models (series compliances, drive
+   scale errors) and keeps the one of least BIC, then runs the held-out chi-square self-check
+   (:func:`cdpm_env.identify.pipeline.calibrate_elastostatic`, the pipeline that
+   ``python -m cdpm_env.calibrate`` runs too). A failed check is reported in
    ``self.report``, ``info["compensation_report"]`` and a ``ModelCheckWarning``: never silently.
 
 ``command_for(points)`` then returns the model's direction-aware commands for the points *in the
@@ -28,13 +29,9 @@ import gymnasium as gym
 import numpy as np
 
 from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
-from cdpm_env.identify.elastostatic import (
-    DEFAULT_FIT,
-    DEFAULT_MIN_TENSION_N,
-    ElastostaticModel,
-    identify_elastostatic,
-)
-from cdpm_env.identify.heldout import CANDIDATES, ModelCheckWarning, select_model
+from cdpm_env.identify.elastostatic import DEFAULT_FIT, DEFAULT_MIN_TENSION_N, ElastostaticModel
+from cdpm_env.identify.heldout import ModelCheckWarning
+from cdpm_env.identify.pipeline import calibrate_elastostatic
 from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_measurements
 from cdpm_env.model.friction import PlayState
 
@@ -164,20 +161,14 @@ class ElastostaticCompensation(CommandLayer):
         kw = {"prior": self.prior, "noise_sigma_mm": self.noise_sigma_mm,
                   "pulley_radius_mm": self.pulley_radius_mm,
                   "start_state": PlayState.at(rig.home_command_mm), "loss": self.loss}
-        if self.model_selection:
-            candidates = (self.fit,) + tuple(c for c in CANDIDATES[1:] if set(c) > set(self.fit))
-            self.selection = select_model(rig.mechanism, plan.commands_mm, res.measured_mm,
-                                          candidates=candidates, **kw)
-            self.identification = self.selection.identification
-            self.report = {"layer": "best", **self.selection.to_mapping()}
-            if not self.selection.check.passed:
-                self.report["warning"] = "best: " + self.selection.check.message
-                warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
-        else:
-            self.identification = identify_elastostatic(
-                rig.mechanism, plan.commands_mm, res.measured_mm, fit=self.fit, **kw)
-            self.report = {"layer": "best", "fit": list(self.fit),
-                           "dropped": self.identification.n_dropped}
+        cal = calibrate_elastostatic(rig.mechanism, plan.commands_mm, res.measured_mm,
+                                     fit=self.fit, model_selection=self.model_selection, **kw)
+        self.selection = cal.selection
+        self.identification = cal.identification
+        self.report = {"layer": "best", **cal.report()}
+        if not cal.passed:
+            self.report["warning"] = "best: " + cal.message
+            warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
         self.model = self.identification.model
         self._home = np.array(rig.home_command_mm)
         self._calibration = (np.array(plan.commands_mm), np.array(res.measured_mm))

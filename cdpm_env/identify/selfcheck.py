@@ -48,6 +48,8 @@ class Limits:
     anchor_tolerance_mm: float = 50.0  # exit point within 50 mm of its nominal
     zero_length_tolerance_mm: float = 50.0
     max_friction_half_width_mm: float = 20.0
+    max_drive_scale: float = 0.05  # |s| <= 5 %: a guide 18 deg out of line
+    max_series_compliance_mm_per_N: float = 2.0  # 4 prior sigmas
 
 
 DEFAULT_LIMITS = Limits()
@@ -240,7 +242,8 @@ def check_fit(
 def elastostatic_bounds(model, limits: Limits = DEFAULT_LIMITS) -> list[Bound]:
     """The plausibility bounds of an elastostatic model against its nominal mechanism: EA within
     ``EA_factor``, exit points and zero lengths within their tolerances, friction half widths in
-    [0, ``max_friction_half_width_mm``]."""
+    [0, ``max_friction_half_width_mm``], drive scales in +-``max_drive_scale`` and series
+    compliances in [0, ``max_series_compliance_mm_per_N``] (both 0 unless fitted)."""
     mech = model.mechanism
     return [
         Bound("EA_N", model.EA_N, mech.cable_EA_N, factor=limits.EA_factor, unit=" N"),
@@ -250,6 +253,10 @@ def elastostatic_bounds(model, limits: Limits = DEFAULT_LIMITS) -> list[Bound]:
               tolerance=limits.zero_length_tolerance_mm, unit=" mm"),
         Bound("friction_half_width_mm", model.friction_half_width_mm, 0.0, unit=" mm", low=0.0,
               high=limits.max_friction_half_width_mm),
+        Bound("drive_scale", model.drive_scale, 0.0, low=-limits.max_drive_scale,
+              high=limits.max_drive_scale),
+        Bound("series_compliance_mm_per_N", model.series_compliance_mm_per_N, 0.0,
+              unit=" mm/N", low=0.0, high=limits.max_series_compliance_mm_per_N),
     ]
 
 
@@ -257,7 +264,8 @@ def check_elastostatic(identification, measured_mm, predicted_mm,
                        limits: Limits = DEFAULT_LIMITS, prior="default") -> SelfCheck:
     """:func:`check_fit` on an :class:`ElastostaticIdentification` (its converged flag, its
     condition number, :func:`elastostatic_bounds` of its model) fitted with ``prior`` (the
-    default :class:`ElastostaticPrior`, another one, or None), whose rows enter the chi-square."""
+    default :class:`ElastostaticPrior`, another one, or None), whose rows enter the chi-square
+    (the drive scales' and series compliances' prior rows too, when they are fitted)."""
     from cdpm_env.identify.elastostatic import ElastostaticPrior
 
     r = np.asarray(measured_mm, dtype=np.float64) - np.asarray(predicted_mm, dtype=np.float64)
@@ -266,8 +274,9 @@ def check_elastostatic(identification, measured_mm, predicted_mm,
         pri = ElastostaticPrior() if isinstance(prior, str) else prior
         model, pmap = identification.model, identification.parameter_map
         mean = pri.mean_model(model.mechanism, model.pulley_radius_mm)
-        rp = (identification.x - pmap.x_of(mean.theta)) / pmap.x_of(
-            pri.sigma_theta(model.mechanism))
+        x_sigma = pmap.x_of(pri.sigma_theta(model.mechanism)) + pmap.x_of_extras(
+            pri.sigma_extras(model.m))
+        rp = (identification.x - pmap.x_of(mean.theta) - pmap.x_of_extras(mean.extras)) / x_sigma
     return check_fit(r, identification.noise_sigma_mm,
                      elastostatic_bounds(identification.model, limits),
                      n_fitted=len(identification.x), converged=identification.success,

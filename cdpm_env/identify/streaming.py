@@ -35,23 +35,31 @@ from cdpm_env.identify.elastostatic import (
     WEAK_THRESHOLD,
     ElastostaticIdentification,
     ParameterMap,
+    _Coordinates,
     _resolve_prior,
     describe_combination,
     home_state,
     identify_elastostatic,
 )
+from cdpm_env.identify.sensitivities import free_lengths_and_derivatives, position_jacobian
+from cdpm_env.model.friction import PlayState
 from cdpm_env.model.mechanism import Mechanism
 
 #: Up to this many rows, :func:`identify` is ``identify_elastostatic`` itself (above it the
 #: two stages are cheaper: 20,000 rows take 20 s of CPU directly, 200,000 take 16 s in two).
 DIRECT_MAX_ROWS = 5_000
-#: Rows of the basin stage (the log's first rows).
-PREFIX_ROWS = 5_000
+#: Rows of the basin stage (the log's first rows): the multistart fit there picks the
+#: stiffness basin; the refinement does the rest (5,000 rows gave the same result, 4 x slower).
+PREFIX_ROWS = 1_000
 #: Rows per chunk of the refinement's sums.
 CHUNK_ROWS = 20_000
 #: The refinement stops when a step lowers the cost (half the chi-square, prior included) by
 #: less than this: near the optimum the remaining distance is then about 0.05 standard errors.
 GAIN_TOL = 1e-3
+#: The coarse stage (logs of at least 2 x this many rows) fits every (N // COARSE_ROWS)-th row
+#: first, to within :data:`COARSE_TOL` of its cost; the full passes then start close.
+COARSE_ROWS = 20_000
+COARSE_TOL = 0.05
 
 
 def identify(
@@ -78,7 +86,7 @@ def identify(
                                      noise_sigma_mm=noise_sigma_mm,
                                      pulley_radius_mm=pulley_radius_mm,
                                      weak_threshold=weak_threshold)
-    bar = _progress(progress, c.shape[0])
+    bar = progress_reporter(progress, c.shape[0])
     try:
         bar("basin", 0)
         first = identify_elastostatic(mechanism, c[:PREFIX_ROWS], y[:PREFIX_ROWS], prior=prior,
@@ -86,13 +94,13 @@ def identify(
                                       pulley_radius_mm=pulley_radius_mm,
                                       weak_threshold=weak_threshold)
         bar("basin", 1)
-        return _refine(mechanism, c, y, first, prior, fit, float(noise_sigma_mm),
-                       pulley_radius_mm, max_iter, weak_threshold, bar)
+        return _refine(mechanism, c, y, first, prior, float(noise_sigma_mm), pulley_radius_mm,
+                       None, max_iter, weak_threshold, bar)
     finally:
         bar("close", 0)
 
 
-def _progress(progress, n_rows: int) -> Callable[[str, int], None]:
+def progress_reporter(progress, n_rows: int) -> Callable[[str, int], None]:
     if callable(progress):
         return progress
     if not progress:
@@ -115,48 +123,73 @@ def _progress(progress, n_rows: int) -> Callable[[str, int], None]:
     return update
 
 
-def _refine(mechanism, c, y, first, prior, fit, sigma, pulley_radius_mm, max_iter,
+def refine(mechanism, commands, measured, start: ElastostaticIdentification, *,
+           prior="default", noise_sigma_mm: float = 0.16, pulley_radius_mm: float = 0.0,
+           start_state: PlayState | None = None, max_iter: int = 50,
+           weak_threshold: float = WEAK_THRESHOLD, progress=False) -> ElastostaticIdentification:
+    """The refinement stage on every row (module docstring), from the identification ``start``
+    (of a prefix of the log, or of a model selection on it), fitting ``start.fit`` (the drive
+    scales and series compliances too); a row of NaN in ``measured`` is a dropout."""
+    bar = progress_reporter(progress, np.asarray(commands).shape[0])
+    try:
+        return _refine(mechanism, np.asarray(commands, dtype=np.float64),
+                       np.asarray(measured, dtype=np.float64), start, prior,
+                       float(noise_sigma_mm), pulley_radius_mm, start_state, max_iter,
+                       weak_threshold, bar)
+    finally:
+        bar("close", 0)
+
+
+def _refine(mechanism, c, y, first, prior, sigma, pulley_radius_mm, start_state, max_iter,
             weak_threshold, bar) -> ElastostaticIdentification:
     pri, use_prior = _resolve_prior(prior)
-    pmap = ParameterMap.build(mechanism.m, fit)
-    G, k, N, m = pmap.G, pmap.G.shape[1], c.shape[0], mechanism.m
+    m, N = mechanism.m, c.shape[0]
+    pmap = ParameterMap.build(m, first.fit)
+    G, k = pmap.G, pmap.G.shape[1]
     mean_model = pri.mean_model(mechanism, pulley_radius_mm)
     x_prior = pmap.x_of(mean_model.theta)
-    x_sigma = pmap.x_of(pri.sigma_theta(mechanism))
-    base = pmap.base(mean_model.theta)
-    state = home_state(mechanism)
-    ea = np.array([g.startswith("EA") for g in pmap.groups])
-    fr = np.array([g.startswith("friction") for g in pmap.groups])
-    ea_nom = float(mechanism.cable_EA_N)
+    x_sigma = pmap.x_of(pri.sigma_theta(mechanism)) + pmap.x_of_extras(pri.sigma_extras(m))
+    start_model = first.model
+    base = pmap.base(start_model.theta)
+    state = home_state(mechanism) if start_state is None else start_state
+    coords = _Coordinates(pmap, mechanism.cable_EA_N, x_sigma)
+    valid = np.all(np.isfinite(y), axis=1)
+    n_valid = int(valid.sum())
+    fit_scale = pmap.S is not None and "drive_scale" in pmap.fit
+    warm = np.full((N, 2), np.nan)
 
-    def nat(xi):
-        return np.where(ea, ea_nom * np.exp(-np.where(ea, xi, 0.0)), np.where(fr, np.abs(xi), xi))
+    def model_of(x):
+        th = start_model.with_theta(base + G @ x)
+        return th.with_extras(pmap.extras_of(x, start_model.extras))
 
-    def dnat(xi):
-        return np.where(ea, -ea_nom * np.exp(-np.where(ea, xi, 0.0)),
-                        np.where(fr, np.where(xi < 0, -1.0, 1.0), 1.0))
-
-    def sums(x):
-        """Data ``r^T r``, ``J^T J`` and ``J^T r`` at natural coordinates x (chunked)."""
-        model = mean_model.with_theta(base + G @ x)
-        l0, D, _ = model.free_lengths(c, state)
+    def sums(x, stride):
+        """Data ``r^T r``, ``J^T J`` and ``J^T r`` at natural coordinates x over the rows
+        0, stride, 2 stride, ... (the play operator always runs over every row)."""
+        model = model_of(x)
+        l0, D, dS = free_lengths_and_derivatives(model, c, state, fit_scale)
         S, A, g = 0.0, np.zeros((k, k)), np.zeros(k)
-        for lo in range(0, N, CHUNK_ROWS):
-            hi = min(N, lo + CHUNK_ROWS)
-            P, J = model.sensitivity_at(l0[lo:hi], D[lo:hi])
-            r = ((y[lo:hi] - P) / sigma).reshape(-1)
-            Jd = -(J @ G).reshape(-1, k) / sigma
+        step = CHUNK_ROWS * stride
+        for lo in range(0, N, step):
+            rows = slice(lo, min(N, lo + step), stride)
+            P0 = warm[rows]
+            P, J = position_jacobian(model, pmap, l0[rows], D[rows],
+                                     None if dS is None else dS[rows],
+                                     P0=P0 if np.all(np.isfinite(P0)) else None)
+            warm[rows] = P
+            ok = valid[rows]
+            r = ((y[rows][ok] - P[ok]) / sigma).reshape(-1)
+            Jd = -J[ok].reshape(-1, k) / sigma
             S += float(r @ r)
             A += Jd.T @ Jd
             g += Jd.T @ r
-        bar("refine", 1)
+        bar("refine" if stride == 1 else "coarse", 1)
         return S, A, g
 
     def total(xi, data):
         """Cost, Gram matrix, gradient in internal coordinates (prior rows included), and the
         data sums themselves."""
         S, A, g = data
-        x, d = nat(xi), dnat(xi)
+        x, d = coords.nat(xi), coords.dnat(xi)
         Ai = A * d[:, None] * d[None, :]
         gi = g * d
         if use_prior:
@@ -166,12 +199,18 @@ def _refine(mechanism, c, y, first, prior, fit, sigma, pulley_radius_mm, max_ite
             gi = gi + d / x_sigma * rp
         return 0.5 * S, Ai, gi, data
 
-    x = np.asarray(first.x, dtype=np.float64)
-    xi0 = np.where(ea, np.log(ea_nom / np.where(ea, np.maximum(x, 1e-9), 1.0)), x)
-    xi, data, converged, n_pass = levenberg_marquardt(
-        lambda xi: total(xi, sums(nat(xi))), xi0, max_iter)
-    x = nat(xi)
-    model = mean_model.with_theta(base + G @ x)
+    xi = coords.xi_of(np.asarray(first.x, dtype=np.float64))
+    n_pass = 0
+    stride = N // COARSE_ROWS
+    if stride >= 2:  # the coarse stage: every stride-th row, to a looser tolerance
+        xi, _, _, n_c = levenberg_marquardt(lambda v: total(v, sums(coords.nat(v), stride)),
+                                            xi, max_iter, tol=COARSE_TOL)
+        n_pass += n_c
+    xi, data, converged, n_f = levenberg_marquardt(
+        lambda v: total(v, sums(coords.nat(v), 1)), xi, max_iter)
+    n_pass += n_f
+    x = coords.nat(xi)
+    model = model_of(x)
     S_data, A_data, _ = data
     JtJ = A_data + (np.diag(1.0 / x_sigma**2) if use_prior else 0.0)
     cov = np.linalg.pinv(JtJ, rcond=1e-14, hermitian=True)
@@ -181,27 +220,32 @@ def _refine(mechanism, c, y, first, prior, fit, sigma, pulley_radius_mm, max_ite
     weak = tuple(f"s = {sv[j]:.3g}: " + describe_combination(Vt[j], pmap, mechanism)
                  for j in range(k) if sv[j] < weak_threshold)
     theta_std = np.abs(G) @ x_std
+    extras_std = np.abs(pmap.S) @ x_std if pmap.S is not None else np.zeros(2 * m)
     std = {
         "anchors_mm": theta_std[: 2 * m].reshape(m, 2),
         "zero_length_mm": theta_std[2 * m : 3 * m],
         "EA_N": theta_std[3 * m : 4 * m],
         "friction_half_width_mm": theta_std[4 * m :],
+        "drive_scale": extras_std[:m],
+        "series_compliance_mm_per_N": extras_std[m:],
     }
-    rms = float(np.sqrt(S_data * sigma**2 / N))
+    rms = float(np.sqrt(S_data * sigma**2 / n_valid))
     return ElastostaticIdentification(
         model=model, names=pmap.names, x=x, x_std=x_std, covariance=cov, std=std,
         singular_values=sv, condition_number=cond, weak=weak, rms_residual_mm=rms,
-        n_measurements=N, nfev=int(first.nfev) + n_pass, success=converged, fit=pmap.fit,
-        noise_sigma_mm=sigma, parameter_map=pmap,
+        n_measurements=n_valid, nfev=int(first.nfev) + n_pass, success=converged,
+        fit=pmap.fit, noise_sigma_mm=sigma, parameter_map=pmap, chi2=float(S_data),
+        n_dropped=int(N - n_valid), loss="linear",
     )
 
 
-def levenberg_marquardt(evaluate, xi, max_iter: int):
+def levenberg_marquardt(evaluate, xi, max_iter: int, tol: float = GAIN_TOL):
     """Minimise a cost from ``evaluate(xi) -> (cost, J^T J, J^T r, extra)``: steps
-    ``(A + mu diag(A)) d = -g`` (Marquardt 1963; Moré 1978's diagonal scaling), mu / 3 after an
-    accepted step, x 4 after a rejected one; converged when a step changes the cost by less than
-    :data:`GAIN_TOL` (either way: the play operator makes the cost only piecewise smooth).
-    Returns ``(xi, extra at xi, converged, evaluations)``."""
+    ``(A + mu diag(A)) d = -g`` (Marquardt 1963; More 1978's diagonal scaling), mu / 3 after an
+    accepted step, x 4 after a rejected one. Converged when a step changes the cost by less than
+    ``tol`` (either way: the play operator makes the cost only piecewise smooth), or when the
+    Gauss-Newton model predicts a decrease below ``tol / 10`` at the current point (then no
+    further pass is spent). Returns ``(xi, extra at xi, converged, evaluations)``."""
     cost, A, g, extra = evaluate(xi)
     mu, n = 1e-6, 1
     for _ in range(max_iter):
@@ -210,12 +254,14 @@ def levenberg_marquardt(evaluate, xi, max_iter: int):
         except np.linalg.LinAlgError:
             mu *= 10.0
             continue
+        if -0.5 * float(g @ step) <= 0.1 * tol:
+            return xi, extra, True, n
         tcost, tA, tg, textra = evaluate(xi + step)
         n += 1
         if not np.isfinite(tcost):
             mu *= 4.0
             continue
-        if abs(cost - tcost) <= GAIN_TOL:
+        if abs(cost - tcost) <= tol:
             if tcost <= cost:
                 xi, extra = xi + step, textra
             return xi, extra, True, n
@@ -237,5 +283,5 @@ def _singular_values(gram: np.ndarray):
     return np.sqrt(np.maximum(w[order], 0.0)), V[:, order].T
 
 
-__all__ = ["CHUNK_ROWS", "DIRECT_MAX_ROWS", "GAIN_TOL", "PREFIX_ROWS", "identify",
-           "levenberg_marquardt"]
+__all__ = ["CHUNK_ROWS", "COARSE_ROWS", "COARSE_TOL", "DIRECT_MAX_ROWS", "GAIN_TOL",
+           "PREFIX_ROWS", "identify", "levenberg_marquardt", "progress_reporter", "refine"]
