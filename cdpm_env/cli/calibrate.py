@@ -204,10 +204,10 @@ def main(argv=None) -> int:
         if not cal.passed:
             lines[-1] = "MODEL CHECK FAILED: " + lines[-1]
         return "\n".join([
-            f"identified {len(ident.x)} parameters ({','.join(ident.fit)}) from "
+            (f"identified {len(ident.x)} parameters ({','.join(ident.fit)}) from "
             f"{ident.n_measurements} measurements: rms residual {ident.rms_residual_mm:.4f} mm, "
             f"chi2 p = {check.p_value:.3g}, condition number {ident.condition_number:.3g}, "
-            f"{len(ident.weak)} weak combination(s); {status} -> {args.out}", *lines])
+            f"{len(ident.weak)} weak combination(s); {status} -> {args.out}"), *lines])
 
     return run_cli("calibrate", _parser(), argv, work,
                    extra_errors={SelfCheckFailed: EXIT_SELFCHECK})
