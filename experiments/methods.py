@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import optimizers
 from cdpm_env.agents.sb3 import ALGOS as AGENT_ALGOS
 from cdpm_env.agents.sb3 import DEFAULT_STEPS as AGENT_STEPS
-from cdpm_env.compensation.direct import DEFAULT_MEASUREMENTS_PER_POINT
+from cdpm_env.compensation.direct import DEFAULT_MEASUREMENTS_PER_POINT, RESIDUAL_METHODS
 from cdpm_env.compensation.layers import DEFAULT_PER_POINT_BUDGET
 
 #: Objective evaluations per target of the per-point problems (full and ``--quick`` runs).
@@ -55,6 +55,8 @@ DIRECT_BUDGETS = (10, 20, 50)
 #: The optimisers tuned directly on the rig (``direct-<name>``); lsq needs residuals, the rig
 #: gives a measured position only.
 DIRECT_OPTIMIZERS = ("issa", "ssa", "cmaes", "de", "pso", "random", "bo")
+#: The direct methods that use the measured error vector (``direct-secant``), not an optimiser.
+DIRECT_RESIDUAL = RESIDUAL_METHODS
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,14 @@ def _optimiser(name: str, text: str) -> BaseMethod:
 
 
 def _direct(name: str) -> BaseMethod:
+    if name == "secant":
+        return BaseMethod("direct-secant", "direct", "no model: each target's command offset "
+                          "found on the rig by a regression secant iteration on the measured "
+                          "error vector (the affine fit of all the target's measurements, its "
+                          "Jacobian carried from the previous target; its root is the next "
+                          "command), in path order, approached as in the final run; every "
+                          "evaluation is a measurement", DIRECT_BUDGET,
+                          "rig measurements per target")
     extra = {"cmaes": " with pycma's noise handling (UH-CMA-ES)",
              "bo": " (BoTorch batch Bayesian optimisation, qLogNEI, CPU)"}.get(name, "")
     return BaseMethod(f"direct-{name}", "direct", f"no model: each target's command offset tuned "
@@ -118,7 +128,7 @@ _BASES = (
     BaseMethod("best", "identification", "the project's strongest pipeline: elastostatic "
                "identification (stretch, gravity, pretension, friction direction) from planned "
                "measurements, direction-aware compensation", 40, "planned poses"),
-    *(_direct(name) for name in DIRECT_OPTIMIZERS),
+    *(_direct(name) for name in (*DIRECT_OPTIMIZERS, *DIRECT_RESIDUAL)),
     BaseMethod("ilc", "learning", "iterative learning control of the repeated trajectory from the "
                "nominal command: 3 runs, every point measured, u += L e / k with L the design's "
                "cable-length Jacobian (cdpm_env.compensation.ilc)", 3, "trajectory runs"),

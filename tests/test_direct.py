@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import optimizers
-from cdpm_env.compensation.direct import DirectTuning
+from cdpm_env.compensation.direct import DirectTuning, secant_root
 from cdpm_env.envs.compensation import CompensationEnv
 from cdpm_env.sim.rig import Rig
 from experiments import methods
@@ -72,7 +72,8 @@ def test_direct_tuning_is_reproducible_and_rejects_other_points():
 
 def test_direct_methods_registered_once():
     names = [m for m in methods.REGISTRY if m.startswith("direct-")]
-    assert sorted(names) == sorted(f"direct-{o}" for o in methods.DIRECT_OPTIMIZERS)
+    assert sorted(names) == sorted(f"direct-{o}" for o in (*methods.DIRECT_OPTIMIZERS,
+                                                             *methods.DIRECT_RESIDUAL))
     assert {"issa", "ssa", "cmaes", "de", "pso", "random", "bo"} == set(methods.DIRECT_OPTIMIZERS)
     for n in names:
         spec = methods.parse_method(n)
@@ -126,3 +127,56 @@ def test_cmaes_noise_handling_reevaluates_points_of_the_generation():
     for x in re:  # every re-evaluated point is a point of the generation just evaluated
         assert np.any(np.all(batches[0] == x, axis=1))
     assert len(batches[2]) == lam  # then the next generation
+
+
+A_MAP = np.array([[1.1, 0.2], [-0.1, 0.9]])
+U_STAR = np.array([0.7, -0.4])
+
+
+def test_secant_root_exact_with_the_maps_jacobian_and_counts_its_calls():
+    calls = []
+
+    def residual(u):
+        calls.append(u.copy())
+        return A_MAP @ (u - U_STAR)
+
+    r = secant_root(residual, np.zeros(2), 1.5, 1, jacobian=A_MAP)
+    np.testing.assert_allclose(r.x, U_STAR, atol=1e-12)  # one Newton step on an affine map
+    calls.clear()
+    r = secant_root(residual, np.zeros(2), 1.5, 7)
+    assert len(calls) == 7 and r.points.shape == (7, 2)
+    np.testing.assert_array_equal(r.points, np.array(calls))
+    # the box: a root outside it is clipped to the box
+    r = secant_root(lambda u: u - np.array([5.0, 0.0]), np.zeros(2), 1.5, 3)
+    np.testing.assert_allclose(r.x, [1.5, 0.0])
+
+
+def test_secant_root_averages_the_noise_as_the_ideal_estimator():
+    # e = A (u - u*) + sigma z, prior J = I (wrong): the RMS error of the root after n
+    # measurements against the ideal estimator's, which knows A and measures at u* itself:
+    # sigma sqrt(tr((A^T A)^-1) / n)
+    sigma, n = 0.16, 20
+    errs = []
+    for s in range(400):
+        rng = np.random.default_rng(s)
+        r = secant_root(lambda u: A_MAP @ (u - U_STAR) + sigma * rng.standard_normal(2),
+                        np.zeros(2), 1.5, n)
+        errs.append(r.x - U_STAR)
+    rms = np.sqrt(np.mean(np.sum(np.square(errs), axis=1)))
+    ideal = sigma * np.sqrt(np.trace(np.linalg.inv(A_MAP.T @ A_MAP)) / n)
+    assert 0.8 * ideal < rms < 1.25 * ideal
+
+
+def test_direct_secant_counts_measurements_exactly_and_is_reproducible():
+    env, lay = _layer("secant", budget=7, seed=2)
+    lay.reset(seed=2)
+    assert env.rig.measurements == 3 * 7
+    assert [r.nfev for r in lay.optimization_results] == [7, 7, 7]
+    _, again = _layer("secant", budget=7, seed=2)
+    again.reset(seed=2)
+    np.testing.assert_array_equal(lay.offsets_mm, again.offsets_mm)
+    # on the creep-free rig each target's final true error is below the best it measured
+    env.rig.reset()
+    res = env.rig.execute(env.nominal_commands_mm + env.feedforward_mm, measure=False)
+    final = np.linalg.norm(res.position_mm - TARGETS, axis=1)
+    assert np.all(final < [np.min(t["true_mm"]) + 0.05 for t in lay.traces])

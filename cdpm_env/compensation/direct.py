@@ -36,9 +36,23 @@ budgets of tens of measurements. Every result is kept: ``optimization_results`` 
 :class:`optimizers.OptimizeResult` per target) and ``traces`` (per target: measured and true error
 of every evaluation, for the report's ECDFs; the true error is the rig's ``position_mm``, which
 the layer never reads for its decisions).
+
+The black-box optimisers see the norm of the measured error only. ``optimizer="secant"``
+(method ``direct-secant``) uses the measured error *vector* e(u) = measured - target, a residual
+of two components, as ``lsq`` does on the model problems: :func:`secant_root`, a regression
+secant (stochastic Newton) iteration. After each measurement, the affine model
+e(u) ~ b + J (u - u_bar) is fitted by least squares to all the target's measurements, J pulled
+towards the previous target's J by a ridge term (the Jacobian of neighbouring targets is nearly
+the same; identity at the first target: a command offset moves the end-effector by about as
+much), and the next command is the fitted root, clipped to the target's box. The fit averages
+the sensor noise over all the target's measurements; the result is the root of the last fit,
+itself not measured. One measurement per rig call (the iteration is sequential).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -47,6 +61,53 @@ from cdpm_env.compensation.layers import CommandLayer
 
 #: Rig measurements per target of the direct methods (CLI: ``--direct-budget``).
 DEFAULT_MEASUREMENTS_PER_POINT = 20
+#: The direct methods that use the measured error vector instead of its norm.
+RESIDUAL_METHODS = ("secant",)
+#: Weight (mm^2) of the prior Jacobian in the secant's regression: the prior counts as much as
+#: measurements spread over about 2 mm (chosen on li2023 seeds 0-5, 100-101; 0.16 mm noise).
+SECANT_RIDGE_MM2 = 4.0
+
+
+@dataclass(frozen=True)
+class SecantResult:
+    """Outcome of :func:`secant_root`: ``x`` (2,) the root of the last fit (not measured),
+    ``jacobian`` (2, 2) the last fit's J, ``points`` (budget, 2) and ``residuals`` (budget, 2)
+    the measured points and their residuals in measurement order."""
+
+    x: np.ndarray
+    jacobian: np.ndarray
+    points: np.ndarray
+    residuals: np.ndarray
+
+
+def secant_root(residual: Callable[[np.ndarray], np.ndarray], centre, half_mm: float,
+                budget: int, jacobian=None, ridge_mm2: float = SECANT_RIDGE_MM2) -> SecantResult:
+    """Root of a noisy residual map ``residual(u (d,)) -> (d,)`` in the box ``centre +- half_mm``
+    with ``budget`` calls (each one measurement).
+
+    u_1 = centre; after measurement j, with u_bar, e_bar the means of the measured points and
+    residuals and D, R their deviations, the ridge least-squares fit of e = e_bar + J (u - u_bar):
+    J^T = (D^T D + lambda I)^-1 (D^T R + lambda J0^T) (lambda = ``ridge_mm2``, J0 = ``jacobian``,
+    default I), and u_{j+1} = u_bar - J^+ e_bar clipped to the box. Exact on an affine map whose
+    Jacobian is J0 (one measurement); with noise, the average over all measurements.
+    """
+    c = np.asarray(centre, dtype=np.float64)
+    d = c.shape[0]
+    J0 = np.eye(d) if jacobian is None else np.asarray(jacobian, dtype=np.float64)
+    if int(budget) < 1:
+        raise ValueError(f"budget: must be >= 1 measurement, got {budget}")
+    if not half_mm > 0 or not ridge_mm2 > 0:
+        raise ValueError(f"half_mm and ridge_mm2 must be > 0, got {half_mm}, {ridge_mm2}")
+    U, E = np.empty((int(budget), d)), np.empty((int(budget), d))
+    u, J = c.copy(), J0
+    for j in range(int(budget)):
+        e = np.asarray(residual(u), dtype=np.float64).reshape(d)
+        U[j], E[j] = u, e
+        ub, eb = U[: j + 1].mean(axis=0), E[: j + 1].mean(axis=0)
+        D, R = U[: j + 1] - ub, E[: j + 1] - eb
+        J = np.linalg.solve(D.T @ D + ridge_mm2 * np.eye(d), D.T @ R + ridge_mm2 * J0.T).T
+        u = np.clip(ub - np.linalg.pinv(J) @ eb, c - half_mm, c + half_mm)
+    return SecantResult(u, J, U, E)
 
 
 def small_budget_options(optimizer: str, budget: int, d: int = 2) -> dict:
@@ -93,9 +154,9 @@ class DirectTuning(CommandLayer):
         super().__init__(env)
         import optimizers
 
-        if optimizer not in optimizers.available():
+        if optimizer not in (*optimizers.available(), *RESIDUAL_METHODS):
             raise ValueError(f"optimizer: unknown {optimizer!r}; available: "
-                             f"{', '.join(optimizers.available())}")
+                             f"{', '.join((*optimizers.available(), *RESIDUAL_METHODS))}")
         if int(measurements_per_point) < 1:
             raise ValueError(f"measurements_per_point must be >= 1, got {measurements_per_point}")
         start_boxes_mm = tuple(float(b) for b in start_boxes_mm)
@@ -129,10 +190,10 @@ class DirectTuning(CommandLayer):
         return self._commands.copy()
 
     def _measure(self, rig, target, centre, prefix):
-        """The batched objective of one target: ``Y (q, 2) -> (q,)`` measured errors (mm)."""
+        """The batched residual of one target: ``Y (q, 2) -> (q, 2)`` measured - target (mm)."""
         trace = {"measured_mm": [], "true_mm": []}
 
-        def objective(Y):
+        def residual(Y):
             C = self.inner_command_for(target + centre + Y)
             q, p = C.shape[0], prefix.shape[0]
             seq = np.concatenate([np.broadcast_to(prefix, (q, p, C.shape[1])), C[:, None, :]],
@@ -140,19 +201,21 @@ class DirectTuning(CommandLayer):
             mask = np.zeros(q * (p + 1), dtype=bool)
             mask[p::p + 1] = True
             res = rig.execute(seq, measure=mask)
-            err = np.linalg.norm(res.measured_mm[mask] - target, axis=1)
-            trace["measured_mm"].append(err)
+            e = res.measured_mm[mask] - target
+            trace["measured_mm"].append(np.linalg.norm(e, axis=1))
             trace["true_mm"].append(np.linalg.norm(res.position_mm[mask] - target, axis=1))
-            return err
+            return e
 
-        return objective, trace
+        return residual, trace
 
     def calibrate(self, rig) -> None:
         import optimizers
 
         targets = self.env.unwrapped.targets_mm
         n = targets.shape[0]
-        opt = optimizers.get(self.optimizer)
+        secant = self.optimizer in RESIDUAL_METHODS
+        opt = None if secant else optimizers.get(self.optimizer)
+        jac = None
         seeds = np.random.default_rng(self.seed).integers(2**63 - 1, size=n)
         offsets = np.zeros((n, 2))
         commands = np.empty((n, self.env.unwrapped.mechanism.m))
@@ -163,9 +226,17 @@ class DirectTuning(CommandLayer):
             prefix = np.vstack([rig.home_command_mm[None, :], commands[:k]])
             if self.approach is not None:
                 prefix = prefix[-self.approach:]
-            objective, trace = self._measure(rig, targets[k], centre, prefix)
-            res = opt.minimize(objective, np.tile([-half, half], (2, 1)), self.budget,
-                               int(seeds[k]), **self.optimizer_options)
+            residual, trace = self._measure(rig, targets[k], centre, prefix)
+            if secant:
+                # in y = u - centre, as the optimisers
+                sr = secant_root(lambda y: residual(y[None])[0], np.zeros(2), half, self.budget,
+                                 jac, **self.optimizer_options)
+                jac = sr.jacobian
+                res = _secant_result(sr)
+            else:
+                res = opt.minimize(lambda Y: np.linalg.norm(residual(Y), axis=1),
+                                   np.tile([-half, half], (2, 1)), self.budget, int(seeds[k]),
+                                   **self.optimizer_options)
             offsets[k] = centre + res.x
             commands[k] = self.inner_command_for(targets[k] + offsets[k])[0]
             self.optimization_results.append(res)
@@ -173,3 +244,15 @@ class DirectTuning(CommandLayer):
         self.offsets_mm = offsets
         self._targets = targets.copy()
         self._commands = commands
+
+
+def _secant_result(sr: SecantResult) -> "optimizers.OptimizeResult":
+    """A :class:`optimizers.OptimizeResult` of a secant run, as the optimisers give: ``x`` the
+    root, ``fun`` the last measured error, ``history`` the best-so-far measured error."""
+    import optimizers
+
+    f = np.linalg.norm(sr.residuals, axis=1)
+    return optimizers.OptimizeResult(x=sr.x, fun=float(f[-1]), nfev=f.shape[0],
+                                     history=np.minimum.accumulate(f), nit=f.shape[0],
+                                     status=optimizers.Status.BUDGET_EXHAUSTED,
+                                     stop={"budget": f.shape[0]}, name="secant")
