@@ -301,20 +301,23 @@ def paper_cells(scenario: str, seeds, quick: bool) -> list[CellSpec]:
 
 
 def build_cells(methods, scenarios, seeds, trajectories, quick: bool,
-                direct_budget: int = DIRECT_BUDGET) -> list[CellSpec]:
+                direct_budget=DIRECT_BUDGET) -> list[CellSpec]:
     """The cells of a comparison: methods x scenarios x seeds x trajectories, then the paper's.
 
     Quick: 1000 evaluations per target and 5 evaluation runs; full: 3000 and 10 (ISO 9283).
-    ``direct-*`` methods get ``direct_budget`` rig measurements per target and run on the first
-    (main) trajectory only. Learning agents train on the random family and are scored on every
-    trajectory (held out).
+    ``direct-*`` methods get ``direct_budget`` rig measurements per target (an int, or several:
+    one cell per budget) and run on the first (main) trajectory only. Learning agents train on
+    the random family and are scored on every trajectory (held out).
     """
     budget = QUICK_PER_POINT_BUDGET if quick else PER_POINT_BUDGET
     n_runs = 5 if quick else 10
+    direct_budgets = ([int(direct_budget)] if np.isscalar(direct_budget)
+                      else [int(b) for b in direct_budget])
     main = [
-        CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, n_runs=n_runs,
-                 budget=int(direct_budget) if parse_method(m).kind == "direct" else budget)
-        for sc in scenarios for m in methods for s in seeds for t in trajectories
+        CellSpec(method=m, scenario=sc, seed=int(s), trajectory=t, n_runs=n_runs, budget=b)
+        for sc in scenarios for m in methods
+        for b in (direct_budgets if parse_method(m).kind == "direct" else [budget])
+        for s in seeds for t in trajectories
         # a direct method measures the rig per target: only on the main trajectory
         if t == trajectories[0] or parse_method(m).kind != "direct"
     ]

@@ -95,7 +95,7 @@ def run_task(spec: Any) -> dict:
 
 def build_cells(methods: Sequence[str], scenarios: Sequence[str], seeds: Sequence[int],
                 trajectories: Sequence[str], quick: bool,
-                direct_budget: int = _methods.DIRECT_BUDGET) -> list:
+                direct_budget: int | Sequence[int] = _methods.DIRECT_BUDGET) -> list:
     """The cell specs (:func:`experiments.cells.build_cells`, which knows the quick configuration
     of each method), ordered scenario > method > seed > trajectory, then the paper's cells."""
     from experiments import cells  # imports cdpm_env: only when cells are built, not for --help
@@ -134,6 +134,25 @@ def parse_seeds(text: str) -> list[int]:
             out.append(_seed(part, part))
     if not out:
         raise ValueError("seeds: none given")
+    return list(dict.fromkeys(out))
+
+
+def parse_budgets(text: str) -> list[int]:
+    """``"20"`` or ``"10,20,50"``: rig measurements per target (each >= 1), in the given order."""
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            v = int(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r} is not an integer") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"expected >= 1 measurement per target, got {v}")
+        out.append(v)
+    if not out:
+        raise argparse.ArgumentTypeError("no budget given")
     return list(dict.fromkeys(out))
 
 
@@ -197,9 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "--quick: QUICK_METHODS)")
     ap.add_argument("--trajectories", metavar="A,B", action="append",
                     help="trajectories of each cell (default: the configured ones)")
-    ap.add_argument("--direct-budget", type=int, default=_methods.DIRECT_BUDGET, metavar="N",
-                    help=f"rig measurements per target of the direct-* methods (e.g. "
-                         f"{', '.join(map(str, _methods.DIRECT_BUDGETS))}; default "
+    ap.add_argument("--direct-budget", type=parse_budgets, default=[_methods.DIRECT_BUDGET],
+                    metavar="N[,N...]",
+                    help=f"rig measurements per target of the direct-* methods, one cell per "
+                         f"budget (e.g. {','.join(map(str, _methods.DIRECT_BUDGETS))}; default "
                          f"{_methods.DIRECT_BUDGET})")
     ap.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                     help=f"output directory (default {DEFAULT_OUT}/)")
@@ -245,7 +265,9 @@ def resolve_config(args: argparse.Namespace) -> dict:
         trajectories = list(_methods.QUICK_TRAJECTORIES if quick else _methods.TRAJECTORIES)
     return {"quick": quick, "methods": methods, "scenarios": list(dict.fromkeys(scenarios)),
             "seeds": seeds, "trajectories": list(dict.fromkeys(trajectories)),
-            "direct_budget": int(args.direct_budget),
+            # one budget: an int, as before; several: the list (one cell per budget)
+            "direct_budget": (int(args.direct_budget[0]) if len(args.direct_budget) == 1
+                              else [int(b) for b in args.direct_budget]),
             "executor": args.executor, "workers": args.workers,
             "benchmark": not args.no_benchmark,
             "no_worker_timeout_s": float(getattr(args, "no_worker_timeout_s",
@@ -261,6 +283,18 @@ def run(config: dict, out_dir, *, cache_dir=None, use_cache: bool = True,
     with OutputLock(out_dir):
         return _run_locked(config, Path(out_dir), cache_dir=cache_dir, use_cache=use_cache,
                            progress=progress, plots=plots)
+
+
+def label_direct_budgets(records: Sequence[dict]) -> list[dict]:
+    """With several direct budgets in one run, each direct record's method becomes
+    ``<method>@<budget>`` (:func:`experiments.optimizer_report.budget_label`), so that the
+    tables keep the budgets apart; with one budget the records are returned as they are."""
+    from experiments.optimizer_report import budget_label, direct_budgets
+
+    if len(direct_budgets(records)) <= 1:
+        return list(records)
+    return [{**r, "method": budget_label(r["method"], r["budget"])}
+            if str(r.get("method", "")).startswith("direct-") else r for r in records]
 
 
 def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, progress: bool,
@@ -304,7 +338,7 @@ def _run_locked(config: dict, out_dir: Path, *, cache_dir, use_cache: bool, prog
         if ex is not None:
             # after a stop run_cells has aborted the workers already: do not wait for them
             ex.shutdown(wait=ok, cancel_futures=True)
-    records = results[: len(specs)]
+    records = label_direct_budgets(results[: len(specs)])
     bench = merge_benchmark(tasks, results[len(specs):]) if tasks else None
     cfg = dict(config, workers=workers, n_cells=len(specs), n_tasks=n_todo,
                n_cached=n_cached[0], wall_s=round(time.perf_counter() - t0, 3),
@@ -318,8 +352,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         ap.error("--workers: expected >= 1")
-    if args.direct_budget < 1:
-        ap.error("--direct-budget: expected >= 1 measurement per target")
     try:
         config = resolve_config(args)
         out = check_out_dir(args.out)

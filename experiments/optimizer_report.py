@@ -13,6 +13,11 @@ it. Two parts:
   0.3 mm against measurements, paired Wilcoxon tests between the direct methods (by seed,
   :func:`experiments.stats.paired_wilcoxon`) and ISSA against SSA; ``best`` and ``ilc``, where
   they ran, are reference lines.
+
+With several budgets (``experiments.compare --direct-budget 10,20,50``: the direct records are
+labelled ``<method>@<budget>``, :func:`budget_label`), a table and a plot of AT_p against the
+budget (median over seeds per method and budget; the references with their own measurements)
+come first, then the above per budget.
 """
 
 from __future__ import annotations
@@ -129,6 +134,112 @@ def plot_bbob_ecdf(summary: Mapping, path) -> Path | None:
 def _direct_records(records):
     return [r for r in records if str(r.get("method", "")).startswith("direct-")
             and "direct_trace" in r]
+
+
+def budget_label(method: str, budget: int) -> str:
+    """The record label of a direct method run with ``budget`` measurements per target, when a
+    run has several budgets: ``direct-pso@10``."""
+    return f"{method}@{int(budget)}"
+
+
+def base_method(label: str) -> str:
+    """``direct-pso@10`` -> ``direct-pso`` (any other label as it is)."""
+    return str(label).split("@", 1)[0]
+
+
+def direct_budgets(records) -> list[int]:
+    """The budgets (measurements per target) of the direct records, ascending."""
+    return sorted({int(r["budget"]) for r in _direct_records(records) if "budget" in r})
+
+
+def at_budget(records, budget: int) -> list:
+    """The records of one budget: the direct ones run with ``budget`` (their labels back to the
+    method names) and every other record (the references) as it is."""
+    out = []
+    for r in records:
+        if str(r.get("method", "")).startswith("direct-"):
+            if int(r.get("budget", -1)) == int(budget):
+                out.append({**r, "method": base_method(r["method"])})
+        else:
+            out.append(r)
+    return out
+
+
+def _references(records):
+    """``{reference: (AT_p values on the line, median measurements)}`` of the references run."""
+    out = {}
+    for ref in REFERENCES:
+        rs = [r for r in records if r.get("method") == ref and r.get("trajectory") == "line"]
+        if rs:
+            out[ref] = ([r["atp_mm"] for r in rs], float(np.median([r["measurements"]
+                                                                      for r in rs])))
+    return out
+
+
+def budget_table(records) -> dict:
+    """``{method: {budget: quartiles of AT_p over seeds}}`` of the direct methods (line)."""
+    out: dict = {}
+    for r in _direct_records(records):
+        if r.get("trajectory") != "line":
+            continue
+        out.setdefault(base_method(r["method"]), {}).setdefault(int(r["budget"]), []).append(
+            r["atp_mm"])
+    return {m: {b: stats.quartiles(v) for b, v in sorted(d.items())} for m, d in out.items()}
+
+
+def budget_md(records) -> str:
+    """The AT_p-against-budget table (rows: methods by their median at the largest budget)."""
+    tab = budget_table(records)
+    budgets = direct_budgets(records)
+    if not tab or len(budgets) < 2:
+        return ""
+    n_targets = {int(r["budget"]): len(r["direct_trace"]["true_mm"])
+                 for r in _direct_records(records)}
+
+    def key(m):
+        q = tab[m].get(budgets[-1])
+        return q["median"] if q is not None and np.isfinite(q["median"]) else np.inf
+
+    rows = []
+    for m in sorted(tab, key=key):
+        cells = []
+        for b in budgets:
+            q = tab[m].get(b)
+            cells.append("-" if q is None or q["n"] == 0 else
+                         f"{_fmt(q['median'])} [{_fmt(q['q25'])}, {_fmt(q['q75'])}] ({q['n']})")
+        rows.append([f"`{m}`", *cells])
+    text = ("AT_p (mm) against the budget, median [quartiles] (seeds) per method, the budget in "
+            "rig measurements per target (in all: times the targets, "
+            + ", ".join(f"{b} x {n_targets[b]} = {b * n_targets[b]}" for b in budgets) + "):\n\n")
+    text += _table(["method", *(f"{b} / target" for b in budgets)], rows)
+    refs = _references(records)
+    if refs:
+        text += ("\nReferences (their own measurements, on the same seeds where run): "
+                 + "; ".join(f"`{ref}` {_fmt(stats.quartiles(v)['median'])} mm with "
+                             f"{_fmt(n, 4)} measurements ({len(v)} seeds)"
+                             for ref, (v, n) in refs.items()) + ".\n")
+    return text
+
+
+def plot_direct_budgets(records, path) -> Path | None:
+    tab = budget_table(records)
+    if not tab or len(direct_budgets(records)) < 2:
+        return None
+    fig = _figure((5.5, 4.0))
+    ax = fig.subplots()
+    for m, d in tab.items():
+        b = sorted(d)
+        ax.plot(b, [d[x]["median"] for x in b], marker="o", label=m)
+    for ref, (v, n) in _references(records).items():
+        ax.axhline(float(np.median(v)), ls="--", color="k" if ref == "best" else "grey",
+                   label=f"{ref} ({_fmt(n, 4)} measurements)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("rig measurements per target (budget)")
+    ax.set_ylabel("AT_p (mm), median over seeds")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
 
 
 def incumbent_true_errors(trace: Mapping) -> np.ndarray:
@@ -289,12 +400,30 @@ def optimizer_section(records: Sequence[Mapping], bench: Mapping | None, out_dir
                 if f is not None:
                     files.append(f)
                     parts.append(f"![bbob_ecdf]({f.name})\n")
-    curves = direct_curves(records)
-    md = direct_md(records, curves)
-    if md:
-        parts.append("### Tuning directly on the rig (budget: measurements)\n\n" + md)
+    budgets = direct_budgets(records)
+    if len(budgets) <= 1:
+        sets = [(None, records)]
+    else:
+        sets = [(b, at_budget(records, b)) for b in budgets]
+        md = budget_md(records)
+        if md:
+            parts.append("### Tuning directly on the rig (budget: measurements)\n\n" + md)
+            if plots and out is not None:
+                f = plot_direct_budgets(records, out / "direct_budgets.png")
+                if f is not None:
+                    files.append(f)
+                    parts.append(f"![direct_budgets]({f.name})\n")
+    for b, recs in sets:
+        curves = direct_curves(recs)
+        md = direct_md(recs, curves)
+        if not md:
+            continue
+        head = ("### Tuning directly on the rig (budget: measurements)" if b is None else
+                f"#### {b} measurements per target")
+        parts.append(head + "\n\n" + md)
         if plots and out is not None:
-            f = plot_direct(records, curves, out / "direct_tuning.png")
+            name = "direct_tuning.png" if b is None else f"direct_tuning_{b}.png"
+            f = plot_direct(recs, curves, out / name)
             if f is not None:
                 files.append(f)
                 parts.append(f"![direct_tuning]({f.name})\n")
