@@ -180,3 +180,58 @@ def test_direct_secant_counts_measurements_exactly_and_is_reproducible():
     res = env.rig.execute(env.nominal_commands_mm + env.feedforward_mm, measure=False)
     final = np.linalg.norm(res.position_mm - TARGETS, axis=1)
     assert np.all(final < [np.min(t["true_mm"]) + 0.05 for t in lay.traces])
+
+
+# ------------------------------------------------------------- budgets and the optimiser report
+
+
+def test_direct_budget_option_and_one_cell_per_budget():
+    import argparse
+
+    from experiments.cells import build_cells
+    from experiments.compare import build_parser, parse_budgets
+
+    assert parse_budgets("10,20,50") == [10, 20, 50] and parse_budgets("20") == [20]
+    for bad in ("0", "x", ","):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_budgets(bad)
+    assert build_parser().parse_args(["--direct-budget", "10,50"]).direct_budget == [10, 50]
+    cells = build_cells(["direct-pso", "none"], ["li2023"], [0, 1], ["line"], quick=True,
+                        direct_budget=[10, 50])
+    assert sorted((c.budget, c.seed) for c in cells if c.method == "direct-pso") == [
+        (10, 0), (10, 1), (50, 0), (50, 1)]
+    assert len([c for c in cells if c.method == "none" and c.trajectory == "line"]) == 2
+
+
+def _rec(method, budget, seed, atp, measured, true):
+    return {"method": method, "budget": budget, "seed": seed, "trajectory": "line",
+            "atp_mm": atp, "measurements": budget * len(true),
+            "direct_trace": {"measured_mm": measured, "true_mm": true},
+            "errors_xy_mm": [[atp, 0.0]] * len(true)}
+
+
+def test_optimizer_report_incumbent_and_budget_table():
+    from experiments import optimizer_report as rep
+    from experiments.compare import label_direct_budgets
+
+    # the incumbent is the best *measured* point so far; its true error is reported
+    inc = rep.incumbent_true_errors({"measured_mm": [[3.0, 1.0, 2.0, np.nan]],
+                                     "true_mm": [[0.3, 0.1, 0.2, np.nan]]})
+    np.testing.assert_allclose(inc[0, :3], [0.3, 0.1, 0.1])
+    recs = [_rec("direct-a", b, s, atp, [[1.0] * b], [[0.5] * b])
+            for b, vals in ((2, (4.0, 2.0, 3.0)), (4, (1.0, 3.0, 2.0))) for s, atp in
+            enumerate(vals)]
+    recs.append({"method": "best", "seed": 0, "trajectory": "line", "atp_mm": 0.25,
+                 "measurements": 40})
+    labelled = label_direct_budgets(recs)
+    assert {r["method"] for r in labelled} == {"direct-a@2", "direct-a@4", "best"}
+    assert label_direct_budgets(recs[:3]) == recs[:3]  # one budget: unchanged
+    tab = rep.budget_table(labelled)
+    assert tab["direct-a"][2]["median"] == 3.0 and tab["direct-a"][4]["median"] == 2.0
+    md = rep.budget_md(labelled)
+    assert "| `direct-a` | 3 [2.5, 3.5] (3) | 2 [1.5, 2.5] (3) |" in md
+    assert "`best` 0.25 mm with 40 measurements" in md
+    at2 = rep.at_budget(labelled, 2)
+    assert sorted(r["atp_mm"] for r in at2 if r["method"] == "direct-a") == [2.0, 3.0, 4.0]
+    text, files = rep.optimizer_section(labelled, None, None, plots=False)
+    assert "#### 2 measurements per target" in text and "#### 4 measurements per target" in text
