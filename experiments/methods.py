@@ -186,7 +186,7 @@ DEFAULT_METHODS = (
     "best", *DIRECT_METHODS,
 )
 QUICK_METHODS = ("none", "geometric", "issa", "ssa", *(f"issa+idw{g}" for g in GRID_SIZES_MM),
-                 "best", "direct-issa", "direct-ssa", "direct-cmaes")
+                 "best", "direct-issa", "direct-ssa", "direct-cmaes", "direct-secant")
 DEFAULT_SEEDS = tuple(range(10))
 DEFAULT_SCENARIO = "li2023"
 #: The default run reports the calibrated rig with its unmodelled effects and, side by side, the
