@@ -309,6 +309,13 @@ def _per_target_errors(records, method) -> dict:
     return out
 
 
+def _black_box(method: str) -> bool:
+    """A ``direct-<optimizer>`` of the optimiser registry (not ``direct-secant``)."""
+    import optimizers
+
+    return base_method(method).removeprefix("direct-") in optimizers.available()
+
+
 def _wilcoxon_rows(pairs, data) -> list[list]:
     """One table row per distinct pair (a, b): the paired Wilcoxon test of ``data[a]`` against
     ``data[b]`` (n, median a - b, p or why there is none)."""
@@ -349,6 +356,10 @@ def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
         text += (f"\nSpread of the medians: {_fmt(med[order[0]])} mm (`{order[0]}`) to "
                  f"{_fmt(med[order[-1]])} mm (`{order[-1]}`).\n")
     pairs = [(order[0], m) for m in order[1:]]
+    # the black-box optimisers among themselves too (direct-secant uses the error vector)
+    black = [m for m in order if _black_box(m)]
+    if black and black[0] != order[0]:
+        pairs += [(black[0], m) for m in black[1:]]
     if "direct-issa" in methods and "direct-ssa" in methods:
         pairs.append(("direct-issa", "direct-ssa"))
     wrows = _wilcoxon_rows(pairs, atp)
@@ -365,7 +376,13 @@ def direct_md(records: Sequence[Mapping], curves: Mapping) -> str:
         fr = friedmanchisquare(*([per[m][k] for k in keys] for m in methods))
         text += (f"\nPer (seed, target) pair (barycentre error of each target, {len(keys)} pairs): "
                  f"Friedman test across the {len(methods)} direct methods, p = "
-                 f"{_fmt(float(fr.pvalue))}.\n")
+                 f"{_fmt(float(fr.pvalue))}")
+        bb = [m for m in methods if _black_box(m)]
+        if 3 <= len(bb) < len(methods):
+            fr = friedmanchisquare(*([per[m][k] for k in keys] for m in bb))
+            text += (f"; across the {len(bb)} black-box optimisers only, p = "
+                     f"{_fmt(float(fr.pvalue))}")
+        text += ".\n"
     prow = _wilcoxon_rows(pairs, per)
     if prow:
         text += ("\nPaired Wilcoxon signed-rank tests of the per-target error, paired by (seed, "
