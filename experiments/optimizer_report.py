@@ -235,6 +235,11 @@ def plot_direct_budgets(records, path) -> Path | None:
                    label=f"{ref} ({_fmt(n, 4)} measurements)")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    budgets = direct_budgets(records)
+    ax.set_xticks(budgets, [str(b) for b in budgets])
+    from matplotlib.ticker import NullLocator
+
+    ax.xaxis.set_minor_locator(NullLocator())
     ax.set_xlabel("rig measurements per target (budget)")
     ax.set_ylabel("AT_p (mm), median over seeds")
     ax.grid(alpha=0.3, which="both")
