@@ -22,6 +22,7 @@ executed in that order from a reset rig - exactly what the env does after ``rese
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gymnasium as gym
@@ -39,6 +40,8 @@ from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_m
 from cdpm_env.model.friction import PlayState
 
 TENSION_REFERENCES = ("calibration", "pretension")
+#: planned poses re-measured after a failed held-out check (``best``'s "measure more")
+DEFAULT_REMEASURE = 10
 
 
 def compensated_commands(
@@ -107,6 +110,8 @@ class ElastostaticCompensation(CommandLayer):
         tension_reference: str = "calibration",
         model_selection: bool = True,
         loss: str = "linear",
+        reject_outliers: bool = True,
+        remeasure: int = DEFAULT_REMEASURE,
     ) -> None:
         if tension_reference not in TENSION_REFERENCES:
             raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
@@ -135,6 +140,11 @@ class ElastostaticCompensation(CommandLayer):
         )
         self.model_selection = bool(model_selection)
         self.loss = loss
+        self.reject_outliers = bool(reject_outliers)
+        if int(remeasure) < 0:
+            raise ValueError(f"remeasure must be >= 0, got {remeasure}")
+        self.remeasure = int(remeasure)
+        self.extra_measurements = 0
         self.selection = None
         self.report: dict = {}
         self.plan = None
@@ -164,24 +174,80 @@ class ElastostaticCompensation(CommandLayer):
         kw = {"prior": self.prior, "noise_sigma_mm": self.noise_sigma_mm,
                   "pulley_radius_mm": self.pulley_radius_mm,
                   "start_state": PlayState.at(rig.home_command_mm), "loss": self.loss}
+        commands, measured = np.array(plan.commands_mm), np.array(res.measured_mm)
+        self.extra_measurements = 0
         if self.model_selection:
             candidates = (self.fit,) + tuple(c for c in CANDIDATES[1:] if set(c) > set(self.fit))
-            self.selection = select_model(rig.mechanism, plan.commands_mm, res.measured_mm,
-                                          candidates=candidates, **kw)
-            self.identification = self.selection.identification
-            self.report = {"layer": "best", **self.selection.to_mapping()}
+            sel_kw = {"candidates": candidates, "reject_outliers": self.reject_outliers, **kw}
+            self.selection = select_model(rig.mechanism, commands, measured, **sel_kw)
+            actions = []
             if not self.selection.check.passed:
-                self.report["warning"] = "best: " + self.selection.check.message
+                self.selection, commands, measured, actions = self._after_failed_check(
+                    rig, commands, measured, sel_kw)
+            self.identification = self.selection.identification
+            measured = self.selection.measured_mm  # the rejected outlier rows as NaN
+            self.report = {"layer": "best", **self.selection.to_mapping(), "actions": actions,
+                           "extra_measurements": self.extra_measurements}
+            if not self.selection.check.passed:
+                self.report["warning"] = ("best: " + self.selection.check.message
+                                          + " (model used after: " + "; ".join(
+                                              a["action"] for a in actions) + ")")
                 warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
         else:
             self.identification = identify_elastostatic(
-                rig.mechanism, plan.commands_mm, res.measured_mm, fit=self.fit, **kw)
+                rig.mechanism, commands, measured, fit=self.fit, **kw)
             self.report = {"layer": "best", "fit": list(self.fit),
                            "dropped": self.identification.n_dropped}
         self.model = self.identification.model
         self._home = np.array(rig.home_command_mm)
-        self._calibration = (np.array(plan.commands_mm), np.array(res.measured_mm))
+        self._calibration = (commands, measured)
         self._cache = {}
+
+    def _after_failed_check(self, rig, commands, measured, sel_kw):
+        """What ``best`` does when the held-out check fails (never silently):
+
+        1. *widen*: the wider candidates the BIC did not choose, narrow to wide, each checked;
+           the first that passes is used;
+        2. *measure more*: re-measure the ``remeasure`` planned poses of largest studentised
+           residual under the widest candidate (commanded after the plan, without a reset, so
+           the friction sequence is the executed one; a gross camera error is not repeated, a
+           missing effect is), then select and check again on all rows;
+        3. otherwise the last selection is used, flagged (``report["warning"]``, a warning).
+
+        Returns the selection, the commands and measured rows it saw, and the actions taken."""
+        from cdpm_env.identify.heldout import heldout_check
+        from cdpm_env.identify.outliers import studentized_residuals
+
+        check_kw = {k: v for k, v in sel_kw.items() if k not in ("candidates", "reject_outliers")}
+
+        def widen(sel, commands):
+            for ident in (f for f in sel.fits if set(f.fit) > set(sel.identification.fit)):
+                check = heldout_check(rig.mechanism, commands, sel.measured_mm, ident,
+                                      **check_kw)
+                actions.append({"action": f"widened to {'+'.join(ident.fit)}",
+                                "check": check.to_mapping()})
+                if check.passed:
+                    return dataclasses.replace(sel, identification=ident, check=check)
+            return sel
+
+        actions = []
+        sel = widen(self.selection, commands)
+        if sel.check.passed or self.remeasure == 0:
+            return sel, commands, measured, actions
+        z2 = studentized_residuals(sel.fits[-1], commands, measured, sel_kw.get("start_state"))
+        z2 = np.where(np.isfinite(z2), z2, np.inf)  # dropouts and outliers first
+        rows = np.sort(np.argsort(-z2, kind="stable")[: self.remeasure])
+        more = rig.execute(commands[rows])
+        self.extra_measurements += len(rows)
+        commands = np.vstack([commands, commands[rows]])
+        measured = np.vstack([measured, more.measured_mm])
+        sel = select_model(rig.mechanism, commands, measured, **sel_kw)
+        actions.append({"action": f"re-measured {len(rows)} poses (rows "
+                                  f"{', '.join(str(int(r) + 1) for r in rows)})",
+                        "check": sel.check.to_mapping()})
+        if not sel.check.passed:
+            sel = widen(sel, commands)
+        return sel, commands, measured, actions
 
     def residual_data(self) -> tuple[np.ndarray, np.ndarray]:
         """What the identified model leaves at the calibration poses: the model's predicted

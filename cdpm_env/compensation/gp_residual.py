@@ -56,6 +56,11 @@ DEFAULT_EVAL_RUNS = 10
 MIN_ACTIVE = 5
 #: significance of the chi-square self-checks
 CHECK_ALPHA = 0.01
+#: the GP's outlier rejection: a datum whose leave-one-out z^2 exceeds the chi^2(2) quantile
+#: 1 - OUTLIER_ALPHA / n (Bonferroni over the n data) is dropped and the GP refitted, one at a
+#: time, at most MAX_OUTLIER_FRACTION of the data
+OUTLIER_ALPHA = 0.01
+MAX_OUTLIER_FRACTION = 0.15
 MAP_HALF_MM = 260.0
 MAP_STEPS = 27
 
@@ -102,9 +107,13 @@ class ResidualGP:
     amplitude_bounds_mm2: tuple = (1e-6, 1e2)
     n_restarts: int = 2
     seed: int = 0
+    #: family-wise level of the leave-one-out outlier rejection (None: no rejection)
+    outlier_alpha: float | None = OUTLIER_ALPHA
     gp: GaussianProcessRegressor | None = field(default=None, repr=False)
     X_mm: np.ndarray | None = field(default=None, repr=False)
     E_mm: np.ndarray | None = field(default=None, repr=False)
+    #: (n,) bool mask of the data given to :meth:`fit` that the GP kept (False: rejected)
+    inliers: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.noise_sigma_mm) and self.noise_sigma_mm > 0):
@@ -118,6 +127,20 @@ class ResidualGP:
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(E))):
             row = int(np.flatnonzero(~(np.isfinite(X).all(1) & np.isfinite(E).all(1)))[0])
             raise ValueError(f"GP data row {row + 1} is not finite")
+        keep = np.ones(X.shape[0], dtype=bool)
+        self._fit_kept(X, E)
+        max_out = int(MAX_OUTLIER_FRACTION * X.shape[0])
+        while self.outlier_alpha is not None and (~keep).sum() < max_out and keep.sum() > 2:
+            z2 = self.loo_z2()
+            worst = int(np.argmax(z2))
+            if z2[worst] <= chi2.isf(self.outlier_alpha / keep.sum(), 2):
+                break
+            keep[np.flatnonzero(keep)[worst]] = False  # one at a time: neighbours mask
+            self._fit_kept(X[keep], E[keep])
+        self.inliers = keep
+        return self
+
+    def _fit_kept(self, X, E) -> None:
         start_amp = float(np.clip(np.mean(E**2), *self.amplitude_bounds_mm2))
         kernel = ConstantKernel(start_amp, self.amplitude_bounds_mm2) * RBF(
             self.length_scale_mm, self.length_scale_bounds_mm
@@ -128,7 +151,13 @@ class ResidualGP:
         )
         self.gp.fit(X, E)
         self.X_mm, self.E_mm = X, E
-        return self
+
+    def loo_z2(self) -> np.ndarray:
+        """Leave-one-out z_i^2 (n,) of the kept data: the 2-D residual of each datum predicted
+        from the others over its predictive variance (Rasmussen & Williams Eq. 5.12, both axes),
+        ~ chi^2(2) for a datum the GP and the noise explain."""
+        Kinv = cho_solve((self.gp.L_, True), np.eye(self.X_mm.shape[0]))
+        return np.sum(self.gp.alpha_**2, axis=1) / np.diag(Kinv)
 
     @property
     def fitted(self) -> bool:
@@ -161,10 +190,7 @@ class ResidualGP:
         right; fails if above the 1 - alpha quantile."""
         if self.gp is None or self.X_mm.shape[0] < 2:
             return {"n": 0, "chi2": 0.0, "dof": 0, "p_value": 1.0, "passed": True}
-        Kinv = cho_solve((self.gp.L_, True), np.eye(self.X_mm.shape[0]))
-        d = np.diag(Kinv)
-        z2 = (self.gp.alpha_**2) / d[:, None]  # r_i^2 / var_i = alpha_i^2 / [K^-1]_ii
-        stat, dof = float(np.sum(z2)), 2 * self.X_mm.shape[0]
+        stat, dof = float(np.sum(self.loo_z2())), 2 * self.X_mm.shape[0]
         p = float(chi2.sf(stat, dof))
         return {"n": int(self.X_mm.shape[0]), "chi2": stat, "dof": dof, "p_value": p,
                 "passed": bool(p >= alpha)}
@@ -287,15 +313,37 @@ class GPResidualCompensation(CommandLayer):
         v = np.maximum(np.diag(K), 0.0).reshape(n, 2).mean(axis=1)
         return np.sqrt(gp_std**2 + v)
 
+    def _kept_rows(self, n_inner: int, picked) -> np.ndarray:
+        """Mask over the detected active measurements: kept by the GP's outlier rejection."""
+        n_direct = sum(p is not None for p in picked)
+        if self.gp.inliers is None or len(self.gp.inliers) != n_inner + n_direct:
+            return np.ones(n_direct, dtype=bool)
+        return self.gp.inliers[n_inner:]
+
+    def _kept_direct(self, n_inner: int, picked) -> list:
+        """Trajectory indices of the detected active measurements the GP kept."""
+        idx = [p for p in picked if p is not None]
+        keep = self._kept_rows(n_inner, picked)
+        return [k for k, ok in zip(idx, keep) if ok]
+
+    def _budget_used_below(self) -> int:
+        """Measurements the layer below took beyond its plan (``best`` re-measuring after a
+        failed check, ``extra_measurements``): they come out of this layer's budget, so that
+        the chain's total stays what the user asked for."""
+        try:
+            return int(self.env.get_wrapper_attr("extra_measurements"))
+        except AttributeError:
+            return 0
+
     def _innovations_consistent(self, targets, X0, E, picked, std) -> bool:
         """Do the direct measurements agree with what was predicted before each was taken?
         Chi-square of ||e - mu||^2 / (std^2 + sigma^2) at the measured points, level
         ``CHECK_ALPHA`` (using the current fit: a conservative, slightly optimistic test). The
         stopping rule trusts the predicted bound only while this holds."""
-        idx = [p for p in picked if p is not None]
+        idx = self._kept_direct(len(X0), picked)
         if not idx:
             return True
-        e = np.array(E[len(X0):])
+        e = np.array(E[len(X0):])[self._kept_rows(len(X0), picked)]
         mu = self.gp.predict(targets[idx])[0] + self.model_error_mean_mm(
             self._K_model, [], None)[idx]
         v = std[idx] ** 2 + self.noise_sigma_mm**2
@@ -317,19 +365,21 @@ class GPResidualCompensation(CommandLayer):
         history, picked, dropouts = [], [], 0
         self.gp = ResidualGP(self.noise_sigma_mm, seed=self.seed)
         spent = 0
+        budget = max(self.budget - self._budget_used_below(), 0)
         while True:
             if X:
                 self.gp.fit(np.array(X), np.array(E))
+            kept = self._kept_direct(len(X0), picked)
             _, std = self.gp.predict(targets)
-            std = self.total_std_mm(std, K_model, [p for p in picked if p is not None])
+            std = self.total_std_mm(std, K_model, kept)
             if not X:  # no data at all: the prior says nothing yet, measure the middle first
                 std = np.full(len(targets), np.inf)
             bound = self.bound_mm(std) if np.all(np.isfinite(std)) else float("inf")
             consistent = self._innovations_consistent(targets, X0, E, picked, std)
             history.append({"measurements": spent, "predicted_atp_bound_mm": bound,
                             "max_std_mm": float(np.max(std)), "innovations_ok": consistent})
-            trusted = consistent and spent >= min(MIN_ACTIVE, self.budget)
-            if (bound <= self.target_atp_mm and trusted) or spent >= self.budget:
+            trusted = consistent and spent >= min(MIN_ACTIVE, budget)
+            if (bound <= self.target_atp_mm and trusted) or spent >= budget:
                 break
             k = next_pose(np.where(np.isfinite(std), std, 1.0) if X else
                           -np.abs(np.arange(len(targets)) - len(targets) // 2))
@@ -342,21 +392,25 @@ class GPResidualCompensation(CommandLayer):
                 continue
             X.append(targets[k])
             E.append(y - targets[k])
-        direct = [i for i, p in enumerate(picked) if p is not None]
-        idx = [picked[i] for i in direct]
+        idx = self._kept_direct(len(X0), picked)
         if idx:
-            e_direct = np.array(E[len(X0):])
+            e_direct = np.array(E[len(X0):])[self._kept_rows(len(X0), picked)]
             innovations = e_direct - self.gp.predict(targets[idx])[0]
         else:
             innovations = np.zeros((0, 2))
         self._model_mean = self.model_error_mean_mm(K_model, idx, innovations)
         check = self.gp.loo_check()
+        rejected = [] if self.gp.inliers is None else np.flatnonzero(~self.gp.inliers).tolist()
         self.report = {
             "layer": "gp",
             "inner_residuals": len(X0),
             "active_measurements": spent,
+            "budget": budget,
             "dropouts": dropouts,
             "picked": [p for p in picked if p is not None],
+            # data the GP rejected as outliers (its leave-one-out z^2, module constants):
+            # indices into [inner residuals..., active measurements...]
+            "rejected": rejected,
             "history": history,
             "hyperparameters": self.gp.hyperparameters,
             "check": check,

@@ -366,19 +366,22 @@ class ElastostaticModel:
         G[:, :, 4 * m :] = np.transpose(dF_dl0 * D[..., None], (0, 2, 1))
         J = np.linalg.solve(H, G)
         if self.pulley_radius_mm > 0.0:
+            # dF/da_i at the fixed equilibrium P by central differences of cable i's force
+            # T_i u_i alone (the exit point moves the pulley and its home wrap angle), then
+            # dP/da = H^-1 dF/da as for every other parameter: no equilibrium solves
             h = 1e-4
+            Ga = np.zeros((n, 2, 2 * m))
             for j in range(2 * m):
-                cols = []
-                for s in (1.0, -1.0):
-                    a = self.anchors_mm.copy().ravel()
-                    a[j] += s * h
-                    cols.append(
-                        solve_equilibrium(
-                            a.reshape(m, 2), l0, EA, self.weight_N, self.pulley_radius_mm, P0=P,
-                            law=self.law,
-                        ).position_mm
-                    )
-                J[:, :, j] = (cols[0] - cols[1]) / (2 * h)
+                i = j // 2
+                f = []
+                for sgn in (1.0, -1.0):
+                    a = self.anchors_mm.copy()
+                    a[i, j % 2] += sgn * h
+                    lam_i, u_i, _ = cable_geometry(PulleyLayout.build(a, self.pulley_radius_mm), P)
+                    Ti = k[:, i] * np.maximum(lam_i[:, i] - l0[:, i], 0.0)
+                    f.append(Ti[:, None] * u_i[:, i])
+                Ga[:, :, j] = (f[0] - f[1]) / (2 * h)
+            J[:, :, : 2 * m] = np.linalg.solve(H, Ga)
         if compliance:
             Gc = np.transpose(-(k * T * taut)[..., None] * u, (0, 2, 1))
             return P, J, np.linalg.solve(H, Gc)
@@ -662,6 +665,9 @@ class ElastostaticIdentification:
     chi2: float = float("nan")
     n_dropped: int = 0
     loss: str = "linear"
+    #: the fit's objective: the sum of squares of the whitened data and prior rows (with a
+    #: robust loss, of the least-squares rows at its solution)
+    cost: float = float("nan")
 
     @property
     def n_parameters(self) -> int:
@@ -932,6 +938,7 @@ def identify_elastostatic(
         n_measurements=N, nfev=nfev, success=bool(sol.success), fit=pmap.fit,
         noise_sigma_mm=float(noise_sigma_mm), parameter_map=pmap,
         chi2=float(np.sum(r**2) / noise_sigma_mm**2), n_dropped=int(c.shape[0] - N), loss=loss,
+        cost=float(np.sum(resid(x) ** 2)),
     )
 
 

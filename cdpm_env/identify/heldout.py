@@ -10,12 +10,23 @@ Ann. Stat. 1978): a parameter whose effect is absent lowers chi^2 by ~1 and pays
 :func:`heldout_check` is the self-check on measurements the model was not fitted to: K-fold
 cross-validation over the measuring sequence (fold j: rows j, j + K, ...), each fold's rows
 left out of the fit as dropouts (their commands still executed, so the friction sequence is the
-real one), then predicted by the model of the other rows. With r the held-out residual and
-v = sigma^2 + (the fold model's prediction variance per axis) the statistic sum r^2 / v follows
-chi^2(2N) if the model class contains the rig and the camera noise is what the sensor says
-(e.g. Hastie, Tibshirani & Friedman 2009, Sec. 7.10 for cross-validation; the chi-square
-goodness-of-fit test, Bard 1974, ch. 7). It fails if p < ``alpha``; a failed model is reported
+real one), then predicted by the model of the other rows. With r the fold's held-out residuals
+(2 n_h values) and S = sigma^2 I + J C J^T + D their covariance - the camera noise, the fold
+model's linearised parameter uncertainty *with its correlations between the held-out rows* (one
+parameter error moves them all), and D the excess of the empirical spread of the K fold models'
+predictions of each row (a grouped jackknife, sum_k (p_k - mean)^2) over the linearised variance
+- the statistic sum_folds r^T S^-1 r follows chi^2(2N) if the model class contains the rig and
+the camera noise is what the sensor says (e.g. Hastie, Tibshirani & Friedman 2009, Sec. 7.10 for
+cross-validation; the chi-square goodness-of-fit test, Bard 1974, ch. 7; Efron & Tibshirani
+1993, ch. 11 for the jackknife). It fails if p < ``alpha``; a failed model is reported
 (``passed = False`` and a message naming the statistic), never used silently.
+
+Why D: on li2023_rigid (exactly the model class) the earlier statistic, per-row radial variance
+only, fired on 2 of 10 seeds at alpha = 0.01. Two causes, both fixed: a fit in a local minimum
+(seed 108: an EA of 550 N; it is now restarted, ``_rescued``) and a pose that only it determines
+(seed 109: with the exit points 15 mm off, 3 prior sigmas, the fold without that pose predicts
+it 2 mm off while its linearised std says 0.2 mm; the fold-to-fold spread of the prediction
+sees it).
 
 (The reliability issue's in-sample self-check, ``cdpm_env.identify.selfcheck`` on its branch,
 tests convergence, in-sample chi-square, plausibility and conditioning; this module's check is
@@ -34,8 +45,10 @@ from cdpm_env.identify.elastostatic import (
     DEFAULT_FIT,
     WIDE_FIT,
     ElastostaticIdentification,
+    fitted_jacobian,
     identify_elastostatic,
 )
+from cdpm_env.identify.outliers import DEFAULT_OUTLIER_ALPHA, flag_outliers, studentized_residuals
 
 DEFAULT_FOLDS = 5
 DEFAULT_ALPHA = 0.01
@@ -44,6 +57,12 @@ DEFAULT_ALPHA = 0.01
 FOLD_TOL = 1e-8
 #: nested candidates, narrow to wide
 CANDIDATES = (DEFAULT_FIT, COMPLIANT_FIT, WIDE_FIT)
+#: level of the in-sample chi-square below which a fit is restarted staged (``_rescued``)
+FIT_ALPHA = 0.01
+#: the first stage of that restart: EA held at its start value
+STAGED_FIT = ("anchors", "zero_length", "friction")
+#: rounds of outlier rejection and refit (each round may reject several rows)
+MAX_OUTLIER_ROUNDS = 3
 
 
 class ModelCheckWarning(UserWarning):
@@ -79,18 +98,24 @@ class HeldoutCheck:
 @dataclass(frozen=True, eq=False)
 class SelectedModel:
     """:func:`select_model`'s result: the chosen identification, every candidate's
-    ``(fit, k, chi2, bic)`` and the held-out check of the chosen one."""
+    ``(fit, k, chi2, bic)``, the held-out check of the chosen one, every candidate's
+    identification (``fits``, narrow to wide), the rows rejected as sensor outliers (0-based)
+    and the measured data the fits saw (``measured_mm``: those rows set to NaN)."""
 
     identification: ElastostaticIdentification
     candidates: tuple
     check: HeldoutCheck
+    fits: tuple = ()
+    outlier_rows: tuple = ()
+    measured_mm: np.ndarray | None = None
 
     def to_mapping(self) -> dict:
         return {"fit": list(self.identification.fit),
                 "candidates": [{"fit": list(f), "parameters": k, "chi2": c, "bic": b}
                                for f, k, c, b in self.candidates],
                 "check": self.check.to_mapping(),
-                "dropped": self.identification.n_dropped}
+                "dropped": self.identification.n_dropped,
+                "outlier_rows": [int(i) + 1 for i in self.outlier_rows]}
 
 
 def heldout_check(mechanism, commands, measured, identification: ElastostaticIdentification,
@@ -106,10 +131,11 @@ def heldout_check(mechanism, commands, measured, identification: ElastostaticIde
         raise ValueError(f"folds must be >= 2, got {folds}")
     sigma = identification.noise_sigma_mm
     state = identify_kwargs.get("start_state")
-    stat, n, sq = 0.0, 0, 0.0
-    for j in range(int(folds)):
+    K = int(folds)
+    runs = []  # (held rows, fold's positions (N, 2), its dP/dx (N, 2, k), its covariance)
+    for j in range(K):
         held = np.zeros(len(c), dtype=bool)
-        held[j :: int(folds)] = True
+        held[j::K] = True
         held &= valid
         if not held.any():
             continue
@@ -118,10 +144,24 @@ def heldout_check(mechanism, commands, measured, identification: ElastostaticIde
         fold = identify_elastostatic(mechanism, c, y_fit, fit=identification.fit,
                                      initial=identification.model, multistart=False,
                                      tol=FOLD_TOL, **identify_kwargs)
-        r = y[held] - fold.model.predict(c, state)[held]
-        v = sigma**2 + fold.prediction_std(c, state)[held] ** 2 / 2.0
-        stat += float(np.sum(r**2 / v[:, None]))
-        sq += float(np.sum(r**2))
+        P, Jx = fitted_jacobian(fold.model, fold.parameter_map, c, state)
+        runs.append((held, P, Jx, fold.covariance))
+    # the empirical (grouped-jackknife) variance of a fold's prediction of every row, sum_k
+    # (p_k - mean)^2: where the linearisation underrates how much a prediction moves when a
+    # fifth of the data goes (a weakly determined pose, a prior that is too tight), the excess
+    # is added to that row's variance
+    Ps = np.stack([r[1] for r in runs])
+    emp = np.sum((Ps - Ps.mean(axis=0)) ** 2, axis=0) if len(runs) > 1 else np.zeros_like(y)
+    stat, n, sq = 0.0, 0, 0.0
+    for held, P, Jx, cov in runs:
+        r = (y[held] - P[held]).ravel()
+        Jh = Jx[held].reshape(-1, Jx.shape[2])
+        # the fold's parameter error is common to all its held-out rows: their prediction errors
+        # are correlated, S = sigma^2 I + J C J^T (2 n_h x 2 n_h), r^T S^-1 r ~ chi^2(2 n_h)
+        S = Jh @ cov @ Jh.T
+        S += np.diag(sigma**2 + np.maximum(emp[held].ravel() - np.diag(S), 0.0))
+        stat += float(r @ np.linalg.solve(S, r))
+        sq += float(r @ r)
         n += int(held.sum())
     dof = 2 * n
     p = float(chi2_law.sf(stat, dof)) if dof else 1.0
@@ -129,28 +169,80 @@ def heldout_check(mechanism, commands, measured, identification: ElastostaticIde
     return HeldoutCheck(stat, dof, p, bool(p >= alpha), int(folds), rms)
 
 
-def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
-                 folds: int = DEFAULT_FOLDS, alpha: float = DEFAULT_ALPHA,
-                 **identify_kwargs) -> SelectedModel:
-    """Fit each candidate fit (the later ones start from the first's model, with one start),
-    keep the least
-    BIC, run the held-out check on it (module docstring)."""
-    if not candidates:
-        raise ValueError("candidates must name at least one fit")
+def _implausible(ident: ElastostaticIdentification, alpha: float = FIT_ALPHA) -> bool:
+    """Is the in-sample chi-square beyond what the noise allows (chi^2(2N - k), level alpha)?"""
+    dof = max(2 * ident.n_measurements - ident.n_parameters, 1)
+    return bool(chi2_law.sf(ident.chi2, dof) < alpha)
+
+
+def _rescued(mechanism, commands, measured, ident, identify_kwargs):
+    """A fit whose in-sample chi-square is implausible may sit in a local minimum (li2023_rigid
+    seeds 108, 109: an exit point 15 mm off, a low-EA basin); restart it staged - exit points,
+    zero lengths and friction with EA at its start value first, then every group from there -
+    and keep the lower objective. A plausible fit is returned as it is."""
+    if not _implausible(ident) or not set(STAGED_FIT) < set(ident.fit):
+        return ident
+    kw = {k: v for k, v in identify_kwargs.items() if k not in ("initial", "multistart")}
+    stage = identify_elastostatic(mechanism, commands, measured, fit=STAGED_FIT, **kw)
+    again = identify_elastostatic(mechanism, commands, measured, fit=ident.fit,
+                                  initial=stage.model, **kw)
+    return again if again.cost < ident.cost else ident
+
+
+def _fit_chain(mechanism, commands, measured, candidates, starts, identify_kwargs):
+    """Fit each candidate (the later ones start from the first's model, with one start; with
+    ``starts`` (one model per candidate) each starts from its own, with one start)."""
     fits, first = [], None
-    for fit in candidates:
+    for j, fit in enumerate(candidates):
         kw = dict(identify_kwargs)
-        if first is not None:  # nested: start from the narrower model, one start
+        if starts is not None:
+            kw["initial"], kw["multistart"] = starts[j], False
+        elif first is not None:  # nested: start from the narrower model, one start
             kw.setdefault("initial", first.model)
             kw.setdefault("multistart", False)
         ident = identify_elastostatic(mechanism, commands, measured, fit=tuple(fit), **kw)
+        if first is None and starts is None:
+            ident = _rescued(mechanism, commands, measured, ident, identify_kwargs)
         first = first or ident
         fits.append(ident)
+    return fits
+
+
+def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
+                 folds: int = DEFAULT_FOLDS, alpha: float = DEFAULT_ALPHA,
+                 reject_outliers: bool = False, outlier_alpha: float = DEFAULT_OUTLIER_ALPHA,
+                 max_outlier_rounds: int = MAX_OUTLIER_ROUNDS,
+                 **identify_kwargs) -> SelectedModel:
+    """Fit each candidate fit (the later ones start from the first's model, with one start),
+    keep the least BIC, run the held-out check on it (module docstring).
+
+    ``reject_outliers``: after the fits, the rows whose studentised residual under the widest
+    candidate (the one least likely to mistake a missing effect for an outlier) exceeds the
+    Bonferroni threshold (:mod:`cdpm_env.identify.outliers`) become dropouts and every candidate
+    is refitted from its own solution, up to ``max_outlier_rounds`` times; BIC and the check
+    then compare the candidates on the same inlier rows. Without a flagged row the result is
+    exactly that of ``reject_outliers=False``."""
+    if not candidates:
+        raise ValueError("candidates must name at least one fit")
+    y = np.array(measured, dtype=np.float64)
+    fits = _fit_chain(mechanism, commands, y, candidates, None, identify_kwargs)
+    rejected = np.zeros(len(y), dtype=bool)
+    state = identify_kwargs.get("start_state")
+    for _ in range(int(max_outlier_rounds) if reject_outliers else 0):
+        z2 = studentized_residuals(fits[-1], commands, y, state)
+        flags = flag_outliers(z2, rejected, alpha=outlier_alpha)
+        if not flags.any():
+            break
+        rejected |= flags
+        y[flags] = np.nan
+        fits = _fit_chain(mechanism, commands, y, candidates, [f.model for f in fits],
+                          identify_kwargs)
     chosen = min(fits, key=lambda f: f.bic)
-    check = heldout_check(mechanism, commands, measured, chosen, folds=folds, alpha=alpha,
+    check = heldout_check(mechanism, commands, y, chosen, folds=folds, alpha=alpha,
                           **identify_kwargs)
     table = tuple((f.fit, f.n_parameters, f.chi2, f.bic) for f in fits)
-    return SelectedModel(chosen, table, check)
+    return SelectedModel(chosen, table, check, tuple(fits),
+                         tuple(int(i) for i in np.flatnonzero(rejected)), y)
 
 
 __all__ = ["CANDIDATES", "HeldoutCheck", "SelectedModel", "heldout_check", "select_model"]
