@@ -61,8 +61,8 @@ CANDIDATES = (DEFAULT_FIT, COMPLIANT_FIT, WIDE_FIT)
 FIT_ALPHA = 0.01
 #: the first stage of that restart: EA held at its start value
 STAGED_FIT = ("anchors", "zero_length", "friction")
-#: rounds of outlier rejection and refit (each round may reject several rows)
-MAX_OUTLIER_ROUNDS = 3
+#: rounds of outlier rejection and refit (each rejects the worst row beyond the threshold)
+MAX_OUTLIER_ROUNDS = 6
 
 
 class ModelCheckWarning(UserWarning):
@@ -218,8 +218,8 @@ def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
 
     ``reject_outliers``: after the fits, the rows whose studentised residual under the widest
     candidate (the one least likely to mistake a missing effect for an outlier) exceeds the
-    Bonferroni threshold (:mod:`cdpm_env.identify.outliers`) become dropouts and every candidate
-    is refitted from its own solution, up to ``max_outlier_rounds`` times; BIC and the check
+    Bonferroni threshold (:mod:`cdpm_env.identify.outliers`) is rejected - the worst one, then
+    every candidate is refitted from its own solution, up to ``max_outlier_rounds`` times; BIC and the check
     then compare the candidates on the same inlier rows. Without a flagged row the result is
     exactly that of ``reject_outliers=False``."""
     if not candidates:
@@ -233,6 +233,8 @@ def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
         flags = flag_outliers(z2, rejected, alpha=outlier_alpha)
         if not flags.any():
             break
+        # the worst row only: a gross error drags the fit, its neighbours' residuals with it
+        flags = np.arange(len(y)) == int(np.nanargmax(np.where(flags, z2, -np.inf)))
         rejected |= flags
         y[flags] = np.nan
         fits = _fit_chain(mechanism, commands, y, candidates, [f.model for f in fits],
