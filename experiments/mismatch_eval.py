@@ -35,7 +35,23 @@ def summary(rows: list[dict]) -> str:
         n = [r["measurements"] for r in rows if (r["scenario"], r["method"]) == (sc, m)]
         out.append(f"| {sc} | {m} | {a.size} | {np.median(a):.3f} | {np.quantile(a, 0.9):.3f} | "
                    f"{a.max():.3f} | {int(np.median(n))} |")
+    out += ["", worse_than(rows)]
     return "\n".join(out)
+
+
+def worse_than(rows: list[dict], reference: str = "issa+idw10") -> str:
+    """Per scenario and method: the seeds on which the method's AT_p is above ``reference``'s."""
+    ref = {(r["scenario"], r["seed"]): r["atp_mm"] for r in rows if r["method"] == reference}
+    lines = []
+    for sc, m in sorted({(r["scenario"], r["method"]) for r in rows if r["method"] != reference}):
+        mine = [r for r in rows if (r["scenario"], r["method"]) == (sc, m)
+                and (sc, r["seed"]) in ref]
+        if not mine:
+            continue
+        bad = [r["seed"] for r in mine if r["atp_mm"] > ref[(sc, r["seed"])]]
+        lines.append(f"{sc} {m}: worse than {reference} on {len(bad)} of {len(mine)} seeds"
+                     + (f" ({', '.join(map(str, bad))})" if bad else ""))
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -53,8 +69,12 @@ def main(argv=None) -> int:
                 rec = run_cell(CellSpec(method=m, scenario=sc, seed=seed))
                 row = {k: rec[k] for k in KEEP}
                 rep = rec.get("reports", {})
-                row["best_fit"] = rep.get("best", {}).get("fit")
-                row["check_passed"] = rep.get("best", {}).get("check", {}).get("passed")
+                best, gp = rep.get("best", {}), rep.get("gp", {})
+                row["best_fit"] = best.get("fit")
+                row["check_passed"] = best.get("check", {}).get("passed")
+                row["outlier_rows"] = best.get("outlier_rows")
+                row["actions"] = [a["action"] for a in best.get("actions", [])]
+                row["gp_rejected"] = gp.get("rejected")
                 with open(out, "a") as fh:
                     fh.write(json.dumps(row) + "\n")
                 print(json.dumps(row), flush=True)

@@ -131,18 +131,23 @@ def test_heldout_check_still_fires_on_an_effect_the_model_lacks():
 
 
 def test_best_after_a_failed_check_widens_then_measures_more_and_says_so():
-    # creep is in no candidate model: every candidate fails, so best widens (each wider
-    # candidate checked), re-measures `remeasure` planned poses, re-checks, and warns
-    sc = load_scenario("li2023_rigid").with_changes(truth={"creep_ratio": 0.6,
-                                                           "creep_time_s": 200.0})
+    # a camera three times noisier than its specification: no candidate model can pass, so best
+    # checks every wider candidate than the one BIC chose, re-measures `remeasure` planned poses
+    # (counted), selects and checks again, and then warns that it uses a failed model
+    sc = load_scenario("li2023_rigid").with_changes(sensor={"noise_sigma_mm": 0.48})
     env = CompensationEnv(scenario=sc, trajectory="line", rig_seed=5)
-    best = ElastostaticCompensation(env, n_points=24, remeasure=6)
+    best = ElastostaticCompensation(env, n_points=20, remeasure=6, noise_sigma_mm=0.16)
     with pytest.warns(ModelCheckWarning, match="re-measured 6 poses"):
         _, info = best.reset(seed=5)
     rep = info["compensation_report"]
     assert not rep["check"]["passed"]
     kinds = [a["action"].split(" ")[0] for a in rep["actions"]]
-    assert "re-measured" in kinds
-    assert env.rig.measurements == 24 + 6 == best.calibration_measurements
+    assert kinds.count("re-measured") == 1
+    assert all(not a["check"]["passed"] for a in rep["actions"])
+    # widening: every candidate wider than the chosen one is tried, before and after measuring
+    n_wider = len(rep["candidates"]) - 1 - [c["fit"] for c in rep["candidates"]].index(rep["fit"])
+    assert kinds[kinds.index("re-measured") + 1:] == ["widened"] * n_wider
+    assert env.rig.measurements == 20 + 6 == best.calibration_measurements
     assert rep["extra_measurements"] == 6
-    assert best.residual_data()[0].shape[0] <= 30
+    # the model fitted all 26 rows but the dropouts and rejected outliers (both NaN there)
+    assert best.residual_data()[0].shape[0] == 26 - rep["dropped"]

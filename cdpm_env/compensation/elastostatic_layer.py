@@ -241,7 +241,9 @@ class ElastostaticCompensation(CommandLayer):
         self.extra_measurements += len(rows)
         commands = np.vstack([commands, commands[rows]])
         measured = np.vstack([measured, more.measured_mm])
-        sel = select_model(rig.mechanism, commands, measured, **sel_kw)
+        # warm: every candidate starts from the narrowest model of the first selection
+        sel = select_model(rig.mechanism, commands, measured, initial=sel.fits[0].model,
+                           multistart=False, **sel_kw)
         actions.append({"action": f"re-measured {len(rows)} poses (rows "
                                   f"{', '.join(str(int(r) + 1) for r in rows)})",
                         "check": sel.check.to_mapping()})

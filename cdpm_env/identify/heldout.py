@@ -201,11 +201,21 @@ def _fit_chain(mechanism, commands, measured, candidates, starts, identify_kwarg
             kw.setdefault("initial", first.model)
             kw.setdefault("multistart", False)
         ident = identify_elastostatic(mechanism, commands, measured, fit=tuple(fit), **kw)
-        if first is None and starts is None:
-            ident = _rescued(mechanism, commands, measured, ident, identify_kwargs)
         first = first or ident
         fits.append(ident)
     return fits
+
+
+def _rescued_chain(mechanism, commands, measured, candidates, fits, identify_kwargs):
+    """If even the widest fit is implausible the first may sit in a local minimum: restart it
+    (``_rescued``) and, if that found a lower objective, refit the chain from it."""
+    if not _implausible(fits[-1]):
+        return fits
+    better = _rescued(mechanism, commands, measured, fits[0], identify_kwargs)
+    if better is fits[0]:
+        return fits
+    return [better] + _fit_chain(mechanism, commands, measured, candidates[1:],
+                                 [better.model] * (len(candidates) - 1), identify_kwargs)
 
 
 def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
@@ -214,7 +224,9 @@ def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
                  max_outlier_rounds: int = MAX_OUTLIER_ROUNDS,
                  **identify_kwargs) -> SelectedModel:
     """Fit each candidate fit (the later ones start from the first's model, with one start),
-    keep the least BIC, run the held-out check on it (module docstring).
+    keep the least BIC, run the held-out check on it (module docstring). If even the widest
+    fit's in-sample chi-square is implausible, the first fit is restarted staged
+    (``_rescued``) and the chain refitted from it when that lowers the objective.
 
     ``reject_outliers``: after the fits, the rows whose studentised residual under the widest
     candidate (the one least likely to mistake a missing effect for an outlier) exceeds the
@@ -239,9 +251,10 @@ def select_model(mechanism, commands, measured, *, candidates=CANDIDATES,
         y[flags] = np.nan
         fits = _fit_chain(mechanism, commands, y, candidates, [f.model for f in fits],
                           identify_kwargs)
+    fits = _rescued_chain(mechanism, commands, y, candidates, fits, identify_kwargs)
     chosen = min(fits, key=lambda f: f.bic)
-    check = heldout_check(mechanism, commands, y, chosen, folds=folds, alpha=alpha,
-                          **identify_kwargs)
+    check_kw = {k: v for k, v in identify_kwargs.items() if k not in ("initial", "multistart")}
+    check = heldout_check(mechanism, commands, y, chosen, folds=folds, alpha=alpha, **check_kw)
     table = tuple((f.fit, f.n_parameters, f.chi2, f.bic) for f in fits)
     return SelectedModel(chosen, table, check, tuple(fits),
                          tuple(int(i) for i in np.flatnonzero(rejected)), y)
