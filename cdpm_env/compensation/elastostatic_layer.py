@@ -23,6 +23,7 @@ executed in that order from a reset rig - exactly what the env does after ``rese
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gymnasium as gym
@@ -30,12 +31,14 @@ import numpy as np
 
 from cdpm_env.compensation.layers import CommandLayer, _has_command_layer
 from cdpm_env.identify.elastostatic import DEFAULT_FIT, DEFAULT_MIN_TENSION_N, ElastostaticModel
-from cdpm_env.identify.heldout import ModelCheckWarning
-from cdpm_env.identify.pipeline import calibrate_elastostatic
+from cdpm_env.identify.heldout import ModelCheckWarning, select_model
+from cdpm_env.identify.pipeline import calibrate_elastostatic, candidate_fits
 from cdpm_env.identify.planning import DEFAULT_GRID_MM, nominal_commands, plan_measurements
 from cdpm_env.model.friction import PlayState
 
 TENSION_REFERENCES = ("calibration", "pretension")
+#: planned poses re-measured after a failed held-out check (``best``'s "measure more")
+DEFAULT_REMEASURE = 10
 
 
 def compensated_commands(
@@ -104,6 +107,8 @@ class ElastostaticCompensation(CommandLayer):
         tension_reference: str = "calibration",
         model_selection: bool = True,
         loss: str = "linear",
+        reject_outliers: bool = True,
+        remeasure: int = DEFAULT_REMEASURE,
     ) -> None:
         if tension_reference not in TENSION_REFERENCES:
             raise ValueError(f"tension_reference must be one of {TENSION_REFERENCES}, "
@@ -132,6 +137,11 @@ class ElastostaticCompensation(CommandLayer):
         )
         self.model_selection = bool(model_selection)
         self.loss = loss
+        self.reject_outliers = bool(reject_outliers)
+        if int(remeasure) < 0:
+            raise ValueError(f"remeasure must be >= 0, got {remeasure}")
+        self.remeasure = int(remeasure)
+        self.extra_measurements = 0
         self.selection = None
         self.report: dict = {}
         self.plan = None
@@ -161,18 +171,86 @@ class ElastostaticCompensation(CommandLayer):
         kw = {"prior": self.prior, "noise_sigma_mm": self.noise_sigma_mm,
                   "pulley_radius_mm": self.pulley_radius_mm,
                   "start_state": PlayState.at(rig.home_command_mm), "loss": self.loss}
-        cal = calibrate_elastostatic(rig.mechanism, plan.commands_mm, res.measured_mm,
-                                     fit=self.fit, model_selection=self.model_selection, **kw)
+        commands, measured = np.array(plan.commands_mm), np.array(res.measured_mm)
+        self.extra_measurements = 0
+        cal = calibrate_elastostatic(rig.mechanism, commands, measured, fit=self.fit,
+                                     model_selection=self.model_selection,
+                                     reject_outliers=self.reject_outliers, **kw)
         self.selection = cal.selection
-        self.identification = cal.identification
-        self.report = {"layer": "best", **cal.report()}
-        if not cal.passed:
-            self.report["warning"] = "best: " + cal.message
-            warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
+        if self.selection is not None:
+            actions = []
+            if not self.selection.check.passed:
+                sel_kw = {"candidates": candidate_fits(self.fit),
+                          "reject_outliers": self.reject_outliers, **kw}
+                self.selection, commands, measured, actions = self._after_failed_check(
+                    rig, commands, measured, sel_kw)
+            self.identification = self.selection.identification
+            measured = self.selection.measured_mm  # the rejected outlier rows as NaN
+            self.report = {"layer": "best", **self.selection.to_mapping(), "actions": actions,
+                           "extra_measurements": self.extra_measurements}
+            if not self.selection.check.passed:
+                self.report["warning"] = ("best: " + self.selection.check.message
+                                          + " (model used after: " + "; ".join(
+                                              a["action"] for a in actions) + ")")
+                warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
+        else:
+            self.identification = cal.identification
+            self.report = {"layer": "best", **cal.report()}
+            if not cal.passed:
+                self.report["warning"] = "best: " + cal.message
+                warnings.warn(self.report["warning"], ModelCheckWarning, stacklevel=2)
         self.model = self.identification.model
         self._home = np.array(rig.home_command_mm)
-        self._calibration = (np.array(plan.commands_mm), np.array(res.measured_mm))
+        self._calibration = (commands, measured)
         self._cache = {}
+
+    def _after_failed_check(self, rig, commands, measured, sel_kw):
+        """What ``best`` does when the held-out check fails (never silently):
+
+        1. *widen*: the wider candidates the BIC did not choose, narrow to wide, each checked;
+           the first that passes is used;
+        2. *measure more*: re-measure the ``remeasure`` planned poses of largest studentised
+           residual under the widest candidate (commanded after the plan, without a reset, so
+           the friction sequence is the executed one; a gross camera error is not repeated, a
+           missing effect is), then select and check again on all rows;
+        3. otherwise the last selection is used, flagged (``report["warning"]``, a warning).
+
+        Returns the selection, the commands and measured rows it saw, and the actions taken."""
+        from cdpm_env.identify.heldout import heldout_check
+        from cdpm_env.identify.outliers import studentized_residuals
+
+        check_kw = {k: v for k, v in sel_kw.items() if k not in ("candidates", "reject_outliers")}
+
+        def widen(sel, commands):
+            for ident in (f for f in sel.fits if set(f.fit) > set(sel.identification.fit)):
+                check = heldout_check(rig.mechanism, commands, sel.measured_mm, ident,
+                                      **check_kw)
+                actions.append({"action": f"widened to {'+'.join(ident.fit)}",
+                                "check": check.to_mapping()})
+                if check.passed:
+                    return dataclasses.replace(sel, identification=ident, check=check)
+            return sel
+
+        actions = []
+        sel = widen(self.selection, commands)
+        if sel.check.passed or self.remeasure == 0:
+            return sel, commands, measured, actions
+        z2 = studentized_residuals(sel.fits[-1], commands, measured, sel_kw.get("start_state"))
+        z2 = np.where(np.isfinite(z2), z2, np.inf)  # dropouts and outliers first
+        rows = np.sort(np.argsort(-z2, kind="stable")[: self.remeasure])
+        more = rig.execute(commands[rows])
+        self.extra_measurements += len(rows)
+        commands = np.vstack([commands, commands[rows]])
+        measured = np.vstack([measured, more.measured_mm])
+        # warm: every candidate starts from the narrowest model of the first selection
+        sel = select_model(rig.mechanism, commands, measured, initial=sel.fits[0].model,
+                           multistart=False, **sel_kw)
+        actions.append({"action": f"re-measured {len(rows)} poses (rows "
+                                  f"{', '.join(str(int(r) + 1) for r in rows)})",
+                        "check": sel.check.to_mapping()})
+        if not sel.check.passed:
+            sel = widen(sel, commands)
+        return sel, commands, measured, actions
 
     def residual_data(self) -> tuple[np.ndarray, np.ndarray]:
         """What the identified model leaves at the calibration poses: the model's predicted

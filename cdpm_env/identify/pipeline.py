@@ -114,13 +114,15 @@ class Calibration:
 
 def calibrate_elastostatic(mechanism: Mechanism, commands, measured, *, fit=DEFAULT_FIT,
                            model_selection: bool = True, selection_rows: int = SELECTION_ROWS,
-                           progress=False, **identify_kwargs) -> Calibration:
+                           reject_outliers: bool = True, progress=False,
+                           **identify_kwargs) -> Calibration:
     """Identify (and select, and check) the elastostatic model (module docstring).
 
     ``identify_kwargs`` are those of :func:`identify_elastostatic` (prior, noise_sigma_mm,
     pulley_radius_mm, start_state, loss, ...), passed as they are to the selection (or the
     fit); ``progress``: a tqdm bar (True) or a callable ``progress(stage, n)`` for the long-log
-    stages."""
+    stages; ``reject_outliers``: the selection's rejection of gross sensor errors
+    (:func:`cdpm_env.identify.heldout.select_model`)."""
     c = np.asarray(commands, dtype=np.float64)
     y = np.asarray(measured, dtype=np.float64)
     n = int(c.shape[0]) if c.ndim == 2 else 0
@@ -130,7 +132,7 @@ def calibrate_elastostatic(mechanism: Mechanism, commands, measured, *, fit=DEFA
         raise ValueError(f"selection_rows must be >= 1, got {selection_rows}")
     if n <= head:
         if model_selection:
-            sel, error = _select(mechanism, c, y, fit, identify_kwargs)
+            sel, error = _select(mechanism, c, y, fit, reject_outliers, identify_kwargs)
             if sel is not None:
                 return Calibration(sel.identification, sel, n, n)
         ident = identify_elastostatic(mechanism, c, y, fit=fit, **identify_kwargs)
@@ -141,7 +143,8 @@ def calibrate_elastostatic(mechanism: Mechanism, commands, measured, *, fit=DEFA
         bar("selection" if model_selection else "basin", 0)
         sel = error = None
         if model_selection:
-            sel, error = _select(mechanism, c[:head], y[:head], fit, identify_kwargs)
+            sel, error = _select(mechanism, c[:head], y[:head], fit, reject_outliers,
+                                     identify_kwargs)
         if sel is not None:
             start = sel.identification
         else:
@@ -155,11 +158,12 @@ def calibrate_elastostatic(mechanism: Mechanism, commands, measured, *, fit=DEFA
     return Calibration(ident, sel, head if model_selection else 0, n, error)
 
 
-def _select(mechanism, c, y, fit, kwargs):
+def _select(mechanism, c, y, fit, reject_outliers, kwargs):
     """``select_model`` over :func:`candidate_fits`; ``(selection, None)``, or ``(None, reason)``
     when a candidate's fit raised (degenerate data)."""
     try:
-        return select_model(mechanism, c, y, candidates=candidate_fits(fit), **kwargs), None
+        return select_model(mechanism, c, y, candidates=candidate_fits(fit),
+                            reject_outliers=reject_outliers, **kwargs), None
     except (ValueError, np.linalg.LinAlgError) as exc:
         return None, str(exc)
 
