@@ -30,7 +30,13 @@ def _commands(rig, n, seed=7):
 @pytest.mark.parametrize("fidelity", ["quasi_static", "kinematic"])
 def test_effects_off_reproduce_the_saved_outputs_bit_for_bit(name, fidelity):
     """tests/data/rig_reference.npz holds the rig's outputs before the effects existed (commit
-    7d3654c, tests/data/make_rig_reference.py); li2023 then is li2023_rigid now."""
+    7d3654c, tests/data/make_rig_reference.py); li2023 then is li2023_rigid now.
+
+    Bit for bit on the machine that saved it; on another CPU, OpenBLAS's runtime-selected
+    kernels round the trilateration start's matrix products differently, and Newton then stops
+    ~1e-13 mm away (measured on an AMD EPYC: 2.1e-13 mm). Hence 1e-9 mm / 1e-9 N: ten thousand
+    times that rounding, a million times below the sensor noise; any change of the physics
+    moves these numbers by far more."""
     ref = np.load(DATA / "rig_reference.npz")
     rig = Rig("li2023_rigid" if name == "li2023" else name, truth_seed=3, fidelity=fidelity)
     assert rig.scenario.truth.effects_on == ()
@@ -38,10 +44,10 @@ def test_effects_off_reproduce_the_saved_outputs_bit_for_bit(name, fidelity):
     for rep in range(2):
         res = rig.execute(c)
         key = f"{name}/{fidelity}/{rep}"
-        np.testing.assert_array_equal(res.position_mm, ref[key + "/position"])
-        np.testing.assert_array_equal(res.measured_mm, ref[key + "/measured"])
-        np.testing.assert_array_equal(res.tensions_N, ref[key + "/tensions"])
-        np.testing.assert_array_equal(res.free_length_mm, ref[key + "/free_length"])
+        for field, got in (("position", res.position_mm), ("measured", res.measured_mm),
+                           ("tensions", res.tensions_N), ("free_length", res.free_length_mm)):
+            np.testing.assert_allclose(got, ref[f"{key}/{field}"], rtol=0, atol=1e-9,
+                                       err_msg=f"{key}/{field}")
 
 
 def test_effects_off_dynamic_reproduces_the_saved_outputs_bit_for_bit():
