@@ -349,6 +349,12 @@ class DynamicSimulator:
     unstable at 1 ms, so each control substep is split into ``n_inner`` pymunk steps such that
     omega_max * dt_s / n_inner <= ``omega_dt_max`` (omega_max the highest natural frequency at the
     home pose); for the li2023 rig (omega_max ~ 185 rad/s) ``n_inner`` = 1.
+
+    ``settle_tail="linear"`` (default): :meth:`settle` takes the fast path (straight cables,
+    ``n_inner`` = 1): the ramp's free lengths computed at once, integrator steps of
+    :attr:`settle_stride` substeps for the ramp and the approach, and the motion from
+    ``tail_switch_mm`` to rest in closed form (:meth:`_linear_tail`); ``"step"``: every
+    substep integrated to the end, as before (bit for bit). :meth:`run` is the same either way.
     """
 
     def __init__(
