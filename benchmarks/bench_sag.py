@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -72,12 +73,15 @@ def bench_chain(n_segments: int, repeats: int) -> dict:
     c = sc.mechanism.nominal_command(P)
     sim = DynamicSimulator(truth, truth.mass_kg, chain_segments=n_segments)
     walls = []
+    cpus = []
     for _ in range(repeats):
         sim.reset(position_mm=P[0], command_mm=c[0])
         sim.settle(c[:1], max_s=3.0, tol_mm=1e-4)
         t0 = time.perf_counter()
+        c0 = time.process_time()
         sim.run(c, period_s=0.05)
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     inner = sim.n_inner
     end = sim.settle(c[-1:], max_s=5.0, tol_mm=1e-5)
     eq = solve_equilibrium(truth.anchors_mm, end.free_length_mm, truth.EA_N, truth.weight_N,
@@ -88,6 +92,7 @@ def bench_chain(n_segments: int, repeats: int) -> dict:
         "wall_median_s": med,
         "x_real_time_median": 51 * 0.05 / med,
         "x_real_time_best": 51 * 0.05 / min(walls),
+        "x_real_time_cpu": 51 * 0.05 / statistics.median(cpus),
         "pymunk_steps_per_ms": inner,
         "rest_vs_catenary_mm": float(np.hypot(*(end.position_mm[0] - eq.position_mm[0]))),
         "sag_rel_error_max": float(np.max(np.abs(sim.chains.sag_mm() / eq.sag_mm[0] - 1.0))),
@@ -112,11 +117,13 @@ def main(argv=None) -> None:
         r = bench_chain(N, args.repeats)
         print(
             f"pymunk chain N = {N}: circle 2.55 s in {r['wall_median_s'] * 1e3:.0f} ms -> "
-            f"{r['x_real_time_median']:.1f}x real time (best {r['x_real_time_best']:.1f}x), "
+            f"{r['x_real_time_median']:.1f}x real time (best {r['x_real_time_best']:.1f}x; "
+            f"{r['x_real_time_cpu']:.1f}x per CPU second), "
             f"{r['pymunk_steps_per_ms']} pymunk steps per ms; settled end pose vs catenary "
             f"{r['rest_vs_catenary_mm']:.2e} mm, sag error {100 * r['sag_rel_error_max']:.2f} % "
             f"(settled: {r['settled']})"
         )
+    print(f"load average {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
