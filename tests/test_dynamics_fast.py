@@ -149,3 +149,28 @@ def test_dynamic_env_reproducible_bit_for_bit():
                 trace.append(obs)
         traces.append(np.concatenate([np.ravel(x) for x in trace]))
     np.testing.assert_array_equal(traces[0], traces[1])
+
+
+def test_chain_dampers_follow_rates_within_the_hold_tolerance(monkeypatch):
+    """The heavy-cable circle (``large``, N = 4, 1 s): the dampers' reference bodies moved only
+    when a rate changes by > 0.5 % against moving them at every change beyond roundoff (the
+    earlier tolerance, 1e-6 (1 + |rate|)): the same poses within 0.01 mm (16x below the sensor
+    noise) and the same tensions within 0.5 N (of ~100-400 N)."""
+    from cdpm_env.sim import cable_chain
+    from cdpm_env.sim.scenario import draw_truth, load_scenario
+
+    sc = load_scenario("large")
+    truth = draw_truth(sc, np.random.default_rng(16))
+    t = np.arange(21) * 0.05
+    P = np.column_stack([200 * np.sin(0.8 * np.pi * t), 200 * np.cos(0.8 * np.pi * t)])
+    c = sc.mechanism.nominal_command(P)
+    out = []
+    for tol in ((cable_chain.HOLD_RATE_RTOL, cable_chain.HOLD_RATE_ATOL_MM_S), (1e-6, 1e-6)):
+        monkeypatch.setattr(cable_chain, "HOLD_RATE_RTOL", tol[0])
+        monkeypatch.setattr(cable_chain, "HOLD_RATE_ATOL_MM_S", tol[1])
+        sim = DynamicSimulator(truth, truth.mass_kg, chain_segments=4)
+        sim.reset(position_mm=P[0], command_mm=c[0])
+        out.append(sim.run(c, period_s=0.05))
+    a, b = out
+    assert np.max(np.hypot(*(a.position_mm - b.position_mm).T)) < 0.01
+    np.testing.assert_allclose(a.tensions_N, b.tensions_N, atol=0.5)

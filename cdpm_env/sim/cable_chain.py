@@ -56,9 +56,10 @@ _STIFFNESS = pymunk.DampedSpring.stiffness
 _DAMPING = pymunk.DampedSpring.damping
 _MASS = pymunk.Body.mass
 #: :meth:`CableChains.hold` moves the dampers' reference bodies only when a free length's rate
-#: changes by more than this fraction (plus 1e-3 mm/s): a ramp's rate varies by ~1e-3 of itself
+#: changes by more than this fraction (plus HOLD_RATE_ATOL_MM_S): a ramp's rate varies by ~1e-3 of itself
 #: with a drum's eccentricity, which costs the damping force c x that (< 0.1 N on ``large``)
 HOLD_RATE_RTOL = 5e-3
+HOLD_RATE_ATOL_MM_S = 1e-3
 
 
 class CableChains:
@@ -163,7 +164,8 @@ class CableChains:
         given the new velocity: within a 50 ms period they drift a few mm along the chord, which
         turns the damper's line by ~1e-3 rad."""
         rates = list(l0_rate_mm_s) if stretch_rate else [0.0] * self.m
-        if all(abs(r - q) <= HOLD_RATE_RTOL * abs(q) + 1e-3 for r, q in zip(rates, self._rates)):
+        rtol, atol = HOLD_RATE_RTOL, HOLD_RATE_ATOL_MM_S
+        if all(abs(r - q) <= rtol * abs(q) + atol for r, q in zip(rates, self._rates)):
             return  # the same ramp: its rate differs by the roundoff of dl0 / dt, or by a drum's
             # eccentricity (~1e-3 of it; the damper then sees the rate of the period's start)
         self._rates = rates
