@@ -94,7 +94,7 @@ def _nearly_collinear(anchors_mm: np.ndarray, ratio: float = 0.05) -> bool:
     """True for exits on (or near) one line, a suspended rig's beam: their trilateration is
     ill-conditioned (exactly singular for two exits)."""
     sv = np.linalg.svd(anchors_mm - anchors_mm.mean(axis=0), compute_uv=False)
-    return bool(sv[1] <= ratio * sv[0])
+    return bool(sv.size < 2 or sv[1] <= ratio * sv[0])  # one exit: a point, on any line
 
 
 def _hanging_start(anchors_mm: np.ndarray, lengths_mm: np.ndarray, start: np.ndarray) -> np.ndarray:
