@@ -90,8 +90,9 @@ def main(argv=None) -> None:
     ap.add_argument("--rows", type=int, default=200_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dir", default=None, help="where the CSV is kept (reused if present)")
-    ap.add_argument("--reference", default=None,
-                    help="another source tree whose calibrate runs alternately (ratios)")
+    ap.add_argument("--reference", action="append", default=[],
+                    help="another source tree whose calibrate runs alternately (ratios); the "
+                         "first one given is the reference of the ratios; repeatable")
     ap.add_argument("--repeats", type=int, default=1)
     args = ap.parse_args(argv)
     d = Path(args.dir or tempfile.mkdtemp(prefix="bench_calibrate_"))
@@ -104,8 +105,8 @@ def main(argv=None) -> None:
     runs = {}
     configs = [("this tree, default (selection + held-out check)", ROOT, ()),
                ("this tree, --no-model-selection", ROOT, ("--no-model-selection",))]
-    if args.reference:
-        configs.insert(0, ("reference", Path(args.reference).resolve(), ()))
+    for j, ref in enumerate(args.reference):
+        configs.insert(j, ("reference" if j == 0 else f"tree {ref}", Path(ref).resolve(), ()))
     for rep in range(args.repeats):
         for j, (name, src, extra) in enumerate(configs):
             r = run_cli(src, csv, d / f"identified_{j}_{rep}.toml", extra)

@@ -143,12 +143,23 @@ def calibrate_log(rig_toml, measured_csv, out, *, noise_sigma_mm=None, fit=DEFAU
                          f"{_one_based_rows(str(exc), data)}") from None
     ident = cal.identification
     predicted = ident.model.predict(data.commands_mm)
-    check = check_elastostatic(ident, data.measured_mm, predicted)
+    kept = fitted_rows(cal)
+    check = check_elastostatic(ident, data.measured_mm[kept], predicted[kept])
     if not check.passed and not force:
         raise SelfCheckFailed(check)
     atomic_write_text(out, identified_toml_text(rig, ident, check,
                                                 model_selection=selection_table(cal)))
     return cal, check
+
+
+def fitted_rows(cal: Calibration) -> np.ndarray:
+    """The mask (n_rows,) of the rows the identification was fitted to: all but those the
+    selection rejected as sensor outliers (its report's 1-based ``outlier_rows``, if any); the
+    in-sample self-check is over these."""
+    kept = np.ones(cal.n_rows, dtype=bool)
+    for r in cal.report().get("outlier_rows") or ():
+        kept[int(r) - 1] = False
+    return kept
 
 
 def selection_table(cal: Calibration) -> dict | None:
