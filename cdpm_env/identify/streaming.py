@@ -8,15 +8,25 @@ and otherwise runs two stages:
 
 1. **basin**: ``identify_elastostatic`` on the first :data:`PREFIX_ROWS` rows (an exact
    sub-problem: the same commands from the same home state, so the friction play is the log's),
-   which chooses among the stiffness starts and gives the starting point;
-2. **refinement on every row**: Levenberg-Marquardt (Marquardt 1963, with the diagonal scaling of
-   Moré 1978) on the normal equations ``(J^T J + mu diag(J^T J)) dxi = -J^T r``, in the same
-   internal coordinates (log-compliance for EA, ``b = |xi|``) and with the same prior rows. The
-   free lengths come from the play operator over the whole log (a prefix scan, O(N)); the
-   equilibria and their sensitivities (``ElastostaticModel.sensitivity_at``) are computed in
-   chunks of :data:`CHUNK_ROWS` rows whose contributions to ``J^T J``, ``J^T r`` and ``r^T r``
-   are summed, so no (2N x k) matrix is ever held. It stops when a step lowers the cost
-   (half the chi-square) by less than :data:`GAIN_TOL`, or after ``max_iter`` steps.
+   which chooses among the stiffness starts and gives the starting point (the calibration
+   pipeline, :mod:`cdpm_env.identify.pipeline`, uses its model selection on the prefix instead
+   and calls :func:`refine` with the selected model class);
+2. **refinement on every row** (:func:`refine`): Levenberg-Marquardt (Marquardt 1963, with the
+   diagonal scaling of More 1978) on the normal equations ``(J^T J + mu diag(J^T J)) dxi =
+   -J^T r``, in the same internal coordinates as the direct fit (log-compliance for EA,
+   ``|xi|`` for the friction play and the series compliances) and with the same prior rows
+   (the drive scales' and compliances' too). Each pass runs the play operator over the whole
+   log once (one clamp scan, with the exact derivatives in the play and the drive scales) and
+   the equilibria and their exact sensitivities
+   (:func:`cdpm_env.identify.sensitivities.position_jacobian`, closed form also for the exit
+   points with pulleys) in chunks of :data:`CHUNK_ROWS` rows, each started from the previous
+   pass's positions, whose contributions to ``J^T J``, ``J^T r`` and ``r^T r`` are summed, so
+   no (2N x k) matrix is ever held; sensor dropouts (NaN rows) are left out. Logs of at least
+   2 :data:`COARSE_ROWS` rows first converge on every (N // COARSE_ROWS)-th row (the play still
+   over every row: an exact sub-problem) to :data:`COARSE_TOL`. It stops when a step changes
+   the cost (half the chi-square) by less than :data:`GAIN_TOL` (0.045 standard errors near the
+   optimum), when the Gauss-Newton model predicts less than a tenth of it, or after
+   ``max_iter`` steps.
 
 The result is an :class:`~cdpm_env.identify.elastostatic.ElastostaticIdentification` like the
 direct path's: covariance ``(J^T J)^-1`` of the whitened problem, and the singular values of the
