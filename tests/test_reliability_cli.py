@@ -280,7 +280,7 @@ def test_compare_bad_arguments_are_messages(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_unreachable_dask_scheduler_is_one_clear_error():
+def test_unreachable_dask_scheduler_is_one_clear_error(tmp_path):
     from experiments.executor import DASK_CONNECT_TIMEOUT_S, dask_available
 
     if not dask_available():
@@ -288,13 +288,14 @@ def test_unreachable_dask_scheduler_is_one_clear_error():
     t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "experiments.compare", "--methods", "none",
                         "--seeds", "0", "--no-benchmark", "--no-progress", "--executor",
-                        "dask://127.0.0.1:1", "--out", "/tmp/never-written-by-this-test"],
+                        "dask://127.0.0.1:1", "--out", str(tmp_path / "never-written")],
                        cwd=ROOT, capture_output=True, text=True, check=False,
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert time.monotonic() - t0 < DASK_CONNECT_TIMEOUT_S + 40
     assert p.returncode == 2, p.stderr
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:1" in p.stderr
     assert "Traceback" not in p.stderr
+    assert not (tmp_path / "never-written").exists()
 
 
 def test_negative_seed_and_nan_control_period_are_messages():

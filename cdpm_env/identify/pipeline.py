@@ -114,7 +114,7 @@ class Calibration:
 
 def calibrate_elastostatic(mechanism: Mechanism, commands, measured, *, fit=DEFAULT_FIT,
                            model_selection: bool = True, selection_rows: int = SELECTION_ROWS,
-                           reject_outliers: bool = False, progress=False,
+                           reject_outliers: bool = True, progress=False,
                            **identify_kwargs) -> Calibration:
     """Identify (and select, and check) the elastostatic model (module docstring).
 
