@@ -173,3 +173,24 @@ def test_the_point_mass_env_with_zero_attachments_is_unchanged_bit_for_bit():
         assert ra == rb
         if ia is not None:
             np.testing.assert_array_equal(ia["position_mm"], ib["position_mm"])
+
+
+def test_the_platform_env_renders_the_positions_of_its_poses():
+    """The render draws the targets' and the reached poses' (x, y), not their phi: the same image
+    as render_rgb given those positions by hand."""
+    from cdpm_env.envs.platform import PlatformCompensationEnv
+    from cdpm_env.sim import render
+
+    env = PlatformCompensationEnv(PLATE, "line", rig_seed=0, render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, info = env.step(np.zeros(4, np.float32))
+    image = env.render()
+    res = env._last_result
+    expected = render.render_rgb(anchors_mm=PLATE.mechanism.anchors_mm,
+                                 position_mm=res.position_mm[0], tensions_N=res.tensions_N[0],
+                                 slack=res.slack[0], commanded_path_mm=env.targets_mm[:, :2],
+                                 actual_path_mm=np.array(env._path_true).reshape(-1, 2))
+    assert image.shape == expected.shape and image.dtype == np.uint8
+    np.testing.assert_array_equal(image, expected)
+    assert env.targets_mm.shape[1] == 3 and np.array(env._path_true).reshape(-1, 2).shape[0] == 3

@@ -517,7 +517,7 @@ class CompensationEnv(gym.Env):
             position_mm=position,
             tensions_N=tensions,
             slack=slack,
-            commanded_path_mm=self.targets_mm,
+            commanded_path_mm=self.targets_mm[:, :2],  # a platform's poses: their positions
             actual_path_mm=actual,
         )
 

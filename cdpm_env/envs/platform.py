@@ -233,17 +233,3 @@ class PlatformCompensationEnv(CompensationEnv):
         if fault:
             info["fault"] = fault
         return self._observation(), float(reward), terminated, False, info
-
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        from cdpm_env.sim import render
-
-        res = self._last_result
-        position = np.zeros(2) if res is None else res.position_mm[0]
-        tensions = np.zeros(self.mechanism.m) if res is None else res.tensions_N[0]
-        slack = np.zeros(self.mechanism.m, dtype=bool) if res is None else res.slack[0]
-        return render.render_rgb(anchors_mm=self.mechanism.anchors_mm, position_mm=position,
-                                 tensions_N=tensions, slack=slack,
-                                 commanded_path_mm=self.targets_mm[:, :2],
-                                 actual_path_mm=np.array(self._path_true).reshape(-1, 2))
