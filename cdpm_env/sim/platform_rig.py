@@ -43,10 +43,8 @@ from cdpm_env.sim.rig import (
     RigResult,
     _identity,
     _in_simulation,
-    _seed_sequences,
 )
-from cdpm_env.sim.scenario import draw_truth, load_scenario
-from cdpm_env.values import number
+from cdpm_env.sim.scenario import load_scenario
 
 #: [truth] keys the platform rig does not model: each must be 0
 UNSUPPORTED_TRUTH = ("pulley_radius_mm", "routing_length_mm", "frame_stiffness_N_per_mm",
@@ -87,17 +85,8 @@ class PlatformRig(Rig):
             if getattr(spec, key) != 0:
                 raise ValueError(f"[truth] {key} must be 0 for a platform rig (not modelled by "
                                  f"the platform statics), got {getattr(spec, key)}")
-        self.fidelity = fidelity
-        self.on_fault = on_fault
-        self.control_period_s = number(control_period_s, "control_period_s", gt=0.0)
-        self.dynamic_mode = dynamic_mode
-        self.settle_max_s = number(settle_max_s, "settle_max_s", gt=0.0)
-        self.settle_tol_mm = number(settle_tol_mm, "settle_tol_mm", gt=0.0)
-        truth_ss, noise_ss = _seed_sequences(truth_seed)
-        self.truth_seed = truth_seed
-        self.truth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
-        self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
-        self.measurements = 0
+        self._set_options_and_draw_truth(fidelity, on_fault, control_period_s, dynamic_mode,
+                                         settle_max_s, settle_tol_mm, truth_seed, noise_seed)
         mech = self.mechanism
         B = mech.attachments_mm
         self._statics = PlatformStatics(self.truth.anchors_mm, B, self.truth.EA_N,

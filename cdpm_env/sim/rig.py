@@ -203,17 +203,8 @@ class Rig:
         if self.scenario.mechanism.is_platform:
             raise ValueError("a scenario with [mechanism] attachments_mm is a 3-DOF platform: "
                              "use cdpm_env.sim.platform_rig.PlatformRig (or make_rig)")
-        self.fidelity = fidelity
-        self.on_fault = on_fault
-        self.control_period_s = number(control_period_s, "control_period_s", gt=0.0)
-        self.dynamic_mode = dynamic_mode
-        self.settle_max_s = number(settle_max_s, "settle_max_s", gt=0.0)
-        self.settle_tol_mm = number(settle_tol_mm, "settle_tol_mm", gt=0.0)
-        truth_ss, noise_ss = _seed_sequences(truth_seed)
-        self.truth_seed = truth_seed
-        self.truth: RigTruth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
-        self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
-        self.measurements = 0
+        self._set_options_and_draw_truth(fidelity, on_fault, control_period_s, dynamic_mode,
+                                         settle_max_s, settle_tol_mm, truth_seed, noise_seed)
         mech = self.mechanism
         self._workspace = PointMassWorkspace(self.truth.anchors_mm, self.truth.mass_kg,
                                              mech.tension_min_N, mech.tension_max_N)
@@ -435,6 +426,22 @@ class Rig:
         if not all(v > 0.0 for v in l0):
             raise ValueError(f"commands_mm {validation.row_label(0)} gives a non-positive free length")
         return solver.solve_row_floats(l0, P0)
+
+    def _set_options_and_draw_truth(self, fidelity, on_fault, control_period_s, dynamic_mode,
+                                    settle_max_s, settle_tol_mm, truth_seed, noise_seed) -> None:
+        """The run options (validated) and the hidden truth of ``self.scenario``, drawn from
+        ``truth_seed``'s child streams (shared with :class:`PlatformRig`)."""
+        self.fidelity = fidelity
+        self.on_fault = on_fault
+        self.control_period_s = number(control_period_s, "control_period_s", gt=0.0)
+        self.dynamic_mode = dynamic_mode
+        self.settle_max_s = number(settle_max_s, "settle_max_s", gt=0.0)
+        self.settle_tol_mm = number(settle_tol_mm, "settle_tol_mm", gt=0.0)
+        truth_ss, noise_ss = _seed_sequences(truth_seed)
+        self.truth_seed = truth_seed
+        self.truth: RigTruth = draw_truth(self.scenario, np.random.default_rng(truth_ss))
+        self._noise_rng = np.random.default_rng(noise_ss if noise_seed is None else noise_seed)
+        self.measurements = 0
 
     def _validate(self, commands_mm: Any) -> np.ndarray:
         if (type(commands_mm) is np.ndarray and commands_mm.dtype == np.float64
