@@ -440,11 +440,17 @@ class CompensationEnv(gym.Env):
             return (*self._last_state, fault)
         self._last_result = res
         self._episode_measurements += 1
-        state = (res.position_mm[0], res.measured_mm[0], res.tensions_N[0], res.slack[0])
+        state = self._state_of(res)
         self._last_state = state
         if self._with_velocity:
             self._last_velocity = self.rig.velocity_mm_s
         return (*state, "" if res.ok[0] else self._fault_message(k, res.messages[0]))
+
+    @staticmethod
+    def _state_of(res):
+        """What :meth:`_execute` reads of a one-row rig result: (position, measured, tensions,
+        slack)."""
+        return res.position_mm[0], res.measured_mm[0], res.tensions_N[0], res.slack[0]
 
     def step(self, action):
         if self._needs_reset:

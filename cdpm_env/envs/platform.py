@@ -135,28 +135,10 @@ class PlatformCompensationEnv(CompensationEnv):
         return PlatformRig(self.scenario, truth_seed=seed, fidelity=self.fidelity,
                            control_period_s=self.control_period_s)
 
-    def _execute(self, k: int, command: np.ndarray):
-        """(pose, measured pose, tensions, slack, fault or "")."""
-        if np.any(command <= 0):
-            bad = (np.flatnonzero(command <= 0) + 1).tolist()
-            fault = (f"target {k + 1}: the command would make the drive length of cable(s) "
-                     f"{bad} <= 0 ({command.round(3).tolist()} mm); not executed")
-            return (*self._last_state, fault)
-        try:
-            res = self.rig.execute(command[None, :])
-        except ValueError as exc:
-            if "non-positive free length" not in str(exc):
-                raise
-            fault = (f"target {k + 1}: the command would make a free cable length <= 0 "
-                     f"({command.round(3).tolist()} mm); not executed")
-            return (*self._last_state, fault)
-        self._last_result = res
-        self._episode_measurements += 1
-        state = (res.pose[0], res.measured_pose[0], res.tensions_N[0], res.slack[0])
-        self._last_state = state
-        if self._with_velocity:
-            self._last_velocity = self.rig.velocity_mm_s
-        return (*state, "" if res.ok[0] else self._fault_message(k, res.messages[0]))
+    @staticmethod
+    def _state_of(res):
+        """(pose, measured pose, tensions, slack) of a one-row platform rig result."""
+        return res.pose[0], res.measured_pose[0], res.tensions_N[0], res.slack[0]
 
     def _observation(self) -> np.ndarray:
         n = len(self.targets_mm)
